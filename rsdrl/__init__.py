@@ -1,0 +1,1 @@
+"""rsdrl: residual sensor-fusion SAC / DDPG in JAX (networks, agents, replay, training loop)."""
