@@ -38,6 +38,11 @@ class DDPGState:
   action_size: int = struct.field(pytree_node=False)
 
 
+def _copy(tree):
+  """A distinct copy: a target that aliases its online params would be donated twice."""
+  return jax.tree.map(lambda x: jnp.array(x, copy=True), tree)
+
+
 def init(key: jax.Array, obs_example, action_size: int, config) -> DDPGState:
   networks = nets_lib.make_networks(config.obs, action_size, config, actor_out_size=action_size, num_critics=1)
   k_actor, k_critic = jax.random.split(key)
@@ -45,8 +50,8 @@ def init(key: jax.Array, obs_example, action_size: int, config) -> DDPGState:
   actor_params = networks.actor_init(k_actor, obs_example)
   actor_tx = make_optimizer(config.learning_rate, config.max_grad_norm)
   critic_tx = make_optimizer(config.critic_learning_rate or config.learning_rate, config.max_grad_norm)
-  return DDPGState(actor_params=actor_params, critic_params=critic_params, target_actor_params=actor_params,
-                   target_critic_params=critic_params, actor_opt_state=actor_tx.init(actor_params),
+  return DDPGState(actor_params=actor_params, critic_params=critic_params, target_actor_params=_copy(actor_params),
+                   target_critic_params=_copy(critic_params), actor_opt_state=actor_tx.init(actor_params),
                    critic_opt_state=critic_tx.init(critic_params), step=jnp.zeros((), jnp.int32),
                    networks=networks, actor_tx=actor_tx, critic_tx=critic_tx, config=config, action_size=action_size)
 

@@ -56,6 +56,11 @@ def make_optimizer(lr: float, max_grad_norm: float) -> optax.GradientTransformat
   return optax.adam(lr)
 
 
+def _copy(tree):
+  """A distinct copy: a target that aliases its online params would be donated twice."""
+  return jax.tree.map(lambda x: jnp.array(x, copy=True), tree)
+
+
 def init(key: jax.Array, obs_example, action_size: int, config) -> SACState:
   """``obs_example``: a batch of observations (leading axis), e.g. the vectorised reset obs."""
   networks = nets_lib.make_networks(config.obs, action_size, config, actor_out_size=2 * action_size, num_critics=2)
@@ -66,7 +71,7 @@ def init(key: jax.Array, obs_example, action_size: int, config) -> SACState:
   critic_tx = make_optimizer(config.critic_learning_rate or config.learning_rate, config.max_grad_norm)
   alpha_tx = optax.adam(config.alpha_learning_rate or config.learning_rate)
   log_alpha = jnp.asarray(jnp.log(config.init_alpha), jnp.float32)
-  return SACState(actor_params=actor_params, critic_params=critic_params, target_critic_params=critic_params,
+  return SACState(actor_params=actor_params, critic_params=critic_params, target_critic_params=_copy(critic_params),
                   actor_opt_state=actor_tx.init(actor_params), critic_opt_state=critic_tx.init(critic_params),
                   log_alpha=log_alpha, alpha_opt_state=alpha_tx.init(log_alpha), step=jnp.zeros((), jnp.int32),
                   networks=networks, actor_tx=actor_tx, critic_tx=critic_tx, alpha_tx=alpha_tx, config=config,

@@ -71,6 +71,7 @@ class Trainer(NamedTuple):
   sizes: Sizes
   agent: Any  # the agent module (init / act / update)
   episode_keys: frozenset  # "train/<stat>" keys of the per-episode stats (absent when none ended)
+  traces: dict  # {"epoch": number of times the epoch function was traced}
 
 
 def derive_sizes(config: Config, env, obs_spec) -> Sizes:
@@ -148,7 +149,10 @@ def make_train(config: Config, env) -> Trainer:
     (agent_state, key), ms = jax.lax.scan(one, (s.agent, s.key), None, length=sizes.updates_per_step)
     return s.replace(agent=agent_state, key=key), jax.tree.map(jnp.mean, ms)
 
+  traces = {"epoch": 0}
+
   def epoch(state: TrainState):
+    traces["epoch"] += 1  # Python side effect: runs once per trace, never per call
     vupdates = jax.vmap(updates)
     loss_shape = jax.eval_shape(vupdates, state.seeds)[1]
 
@@ -199,7 +203,7 @@ def make_train(config: Config, env) -> Trainer:
     return jax.vmap(one_seed)(state.seeds.agent, jax.random.split(key, sizes.num_seeds))
 
   return Trainer(init=jax.jit(init), epoch=jax.jit(epoch, donate_argnums=0), evaluate=jax.jit(evaluate),
-                 sizes=sizes, agent=agent, episode_keys=episode_keys)
+                 sizes=sizes, agent=agent, episode_keys=episode_keys, traces=traces)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -330,7 +334,8 @@ def _scalar(v) -> float:
   return float(np.mean(v))
 
 
-def run(config: Config, env, run_dir: str | os.PathLike, resume: bool = False, log: Callable = print) -> dict:
+def run(config: Config, env, run_dir: str | os.PathLike, resume: bool = False, log: Callable = print,
+        log_debug: Callable = lambda msg: None) -> dict:
   """Trains ``config`` on ``env`` (training-wrapped) into ``run_dir``; returns the final metrics."""
   run_dir = Path(run_dir)
   meta = read_checkpoint_meta(run_dir) if resume else None
@@ -377,6 +382,7 @@ def run(config: Config, env, run_dir: str | os.PathLike, resume: bool = False, l
         state, metrics = trainer.epoch(state)
         metrics_host = jax.device_get(metrics)
         dt = time.perf_counter() - t0
+        log_debug(f"epoch {epoch_i + 1}: {dt:.2f}s, traces {trainer.traces['epoch']}")
         env_steps = int(state.iteration) * sizes.num_envs
         grad = int(np.sum(metrics_host["train/grad_steps_in_epoch"])) * sizes.num_seeds
         total_env += transitions_per_epoch * sizes.num_seeds

@@ -1,0 +1,1 @@
+"""Command-line entry point for training (``python -m train --help``)."""
