@@ -1,0 +1,124 @@
+"""Residual fusion encoder: feature sizes per obs mode, Eq. (fusion) shortcut, shared encoder, augmentation."""
+
+import functools
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rsdrl import networks
+from rsdrl.config import Config
+
+B, H, W, S = 3, 16, 16, 16
+
+
+def make_obs(mode, key=jax.random.PRNGKey(0)):
+  k1, k2 = jax.random.split(key)
+  image = jax.random.randint(k1, (B, H, W, 4), 0, 256).astype(jnp.uint8)
+  sensor = jax.random.normal(k2, (B, S))
+  return {"fusion": {"image": image, "sensor": sensor}, "image": image, "sensor": sensor}[mode]
+
+
+CONFIG = Config(block_channels=(8, 16), block_strides=(2, 2), hidden_sizes=(32, 32))
+
+
+@pytest.mark.parametrize("mode,size", [("fusion", 116), ("image", 100), ("sensor", 16)])
+def test_encoder_feature_sizes(mode, size):
+  obs = make_obs(mode)
+  enc = networks.FusionEncoder(obs_mode=mode, block_channels=(8, 16), block_strides=(2, 2))
+  params = enc.init(jax.random.PRNGKey(1), obs)
+  feats = enc.apply(params, obs)
+  assert feats.shape == (B, size)
+  assert np.all(np.isfinite(feats))
+  branches = set(params["params"])
+  assert branches == {"fusion": {"image", "sensor"}, "image": {"image"}, "sensor": {"sensor"}}[mode]
+
+
+@pytest.mark.parametrize("mode,size", [("fusion", 116), ("image", 100), ("sensor", 16)])
+def test_q_and_actor_input_sizes(mode, size):
+  nets = networks.make_networks(mode, 2, CONFIG, actor_out_size=4, num_critics=2)
+  obs = make_obs(mode)
+  cparams = nets.critic_init(jax.random.PRNGKey(0), obs)
+  aparams = nets.actor_init(jax.random.PRNGKey(1), obs)
+  assert nets.feature_size == size
+  for i in range(2):
+    # Q-network input: features + 2 actions (118 in fusion mode).
+    assert cparams["params"][f"heads_{i}"]["hidden_0"]["kernel"].shape == (size + 2, 32)
+  actor_mlp = [v for k, v in aparams["params"].items() if k.startswith("MLP")][0]
+  assert actor_mlp["hidden_0"]["kernel"].shape == (size, 32)
+  q = nets.critic_apply(cparams, obs, jnp.zeros((B, 2)))
+  assert q.shape == (B, 2)
+  assert nets.actor_apply(aparams, cparams, obs).shape == (B, 4)
+  # Paper design: Q1, Q2 and the actor each have their own encoder.
+  assert {"encoders_0", "encoders_1"} <= set(cparams["params"])
+  assert any(k.startswith("FusionEncoder") for k in aparams["params"])
+
+
+def _zero_residual(params, num_convs):
+  params = jax.tree.map(lambda x: x, params)
+  for i in range(num_convs):
+    for leaf in ("kernel", "bias"):
+      params["params"][f"conv_{i}"][leaf] = jnp.zeros_like(params["params"][f"conv_{i}"][leaf])
+  return params
+
+
+@pytest.mark.parametrize("num_convs", [2, 3])
+def test_residual_block_zeroed_is_projection_shortcut(num_convs):
+  x = jax.random.normal(jax.random.PRNGKey(0), (B, 8, 8, 4))
+  conv = functools.partial(nn.Conv, padding="SAME")
+  block = networks.ResidualBlock(features=6, conv=conv, act=nn.relu, strides=2, num_convs=num_convs)
+  params = _zero_residual(block.init(jax.random.PRNGKey(1), x), num_convs)
+  out = block.apply(params, x)
+  shortcut = nn.Conv(6, (1, 1), strides=(2, 2), padding="SAME").apply({"params": params["params"]["shortcut"]}, x)
+  assert out.shape == (B, 4, 4, 6)
+  np.testing.assert_array_equal(out, shortcut)
+  # And the residual path is not trivially zero at init.
+  assert not np.allclose(block.apply(block.init(jax.random.PRNGKey(1), x), x), shortcut)
+
+
+def test_residual_block_identity_shortcut_when_shapes_match():
+  x = jax.random.normal(jax.random.PRNGKey(0), (B, 8, 8, 6))
+  conv = functools.partial(nn.Conv, padding="SAME")
+  block = networks.ResidualBlock(features=6, conv=conv, act=nn.relu, strides=1)
+  params = block.init(jax.random.PRNGKey(1), x)
+  assert "shortcut" not in params["params"]
+  np.testing.assert_array_equal(block.apply(_zero_residual(params, 2), x), x)
+
+
+def test_images_scaled_inside_network():
+  img = jnp.full((1, 4, 4, 4), 255, jnp.uint8)
+  np.testing.assert_allclose(networks.scale_image(img), 1.0)
+  assert networks.scale_image(img).dtype == jnp.float32
+
+
+def test_shared_encoder_actor_reads_stop_gradient_features():
+  config = CONFIG.replace(shared_encoder=True)
+  nets = networks.make_networks("fusion", 2, config, actor_out_size=4, num_critics=2)
+  obs = make_obs("fusion")
+  cparams = nets.critic_init(jax.random.PRNGKey(0), obs)
+  aparams = nets.actor_init(jax.random.PRNGKey(1), obs)
+  assert "encoders_0" in cparams["params"] and "encoders_1" not in cparams["params"]
+  assert not any(k.startswith("FusionEncoder") for k in aparams["params"])
+  grads = jax.grad(lambda c: nets.actor_apply(aparams, c, obs).sum())(cparams)
+  assert all(np.all(g == 0) for g in jax.tree.leaves(grads))
+  # But the actor output does depend on the critic encoder's parameters.
+  bumped = jax.tree.map(lambda x: x + 0.1, cparams)
+  assert not np.allclose(nets.actor_apply(aparams, cparams, obs), nets.actor_apply(aparams, bumped, obs))
+
+
+def test_random_shift_is_a_crop_of_the_padded_image():
+  images = jax.random.randint(jax.random.PRNGKey(0), (8, 6, 6, 4), 0, 256).astype(jnp.uint8)
+  out = networks.random_shift(jax.random.PRNGKey(1), images, pad=2)
+  assert out.shape == images.shape and out.dtype == jnp.uint8
+  padded = np.pad(np.asarray(images), ((0, 0), (2, 2), (2, 2), (0, 0)), mode="edge")
+  shifted = 0
+  for b in range(8):
+    crops = [(i, j) for i in range(5) for j in range(5) if np.array_equal(padded[b, i:i + 6, j:j + 6], out[b])]
+    assert crops, f"image {b} is not a crop"
+    shifted += (2, 2) not in crops
+  assert shifted > 0
+  sensor = jnp.ones((8, 16))
+  aug = networks.augment_obs(jax.random.PRNGKey(2), {"image": images, "sensor": sensor}, "fusion")
+  np.testing.assert_array_equal(aug["sensor"], sensor)

@@ -1,0 +1,81 @@
+"""Ring buffer: wrap-around, valid-only sampling, next obs across episode boundaries, masks."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rsdrl import replay
+
+N = 3  # envs
+
+
+def obs_at(t):
+  """Observation of env e at global step t encodes (t, e) in both the image and the sensor."""
+  sensor = jnp.stack([jnp.full((4,), 100.0 * t + e) for e in range(N)])
+  image = jnp.stack([jnp.full((2, 2, 4), (10 * t + e) % 256, jnp.uint8) for e in range(N)])
+  return {"image": image, "sensor": sensor}
+
+
+def fill(steps, capacity_per_env, done_at=(), trunc_at=()):
+  state = replay.init(obs_at(0), 2, capacity_per_env * N, N)
+  ins = jax.jit(replay.insert, donate_argnums=0)
+  for t in range(steps):
+    term = jnp.asarray([float(t in done_at)] * N)
+    trunc = jnp.asarray([float(t in trunc_at)] * N)
+    state = ins(state, obs_at(t), jnp.full((N, 2), t / 100.0), jnp.full((N,), float(t)), term, trunc)
+  return state
+
+
+def test_wrap_around_by_index():
+  state = fill(6, 4)
+  assert int(state.insert_pos) == 2 and int(state.count) == 4
+  # Rows 0,1 were overwritten by steps 4,5; rows 2,3 hold steps 2,3.
+  np.testing.assert_array_equal(state.data.reward[:, 0], [4, 5, 2, 3])
+  np.testing.assert_array_equal(state.data.obs["sensor"][:, 1, 0], [401, 501, 201, 301])
+  assert state.data.obs["image"].dtype == jnp.uint8
+  assert state.data.obs["image"].shape == (4, N, 2, 2, 4)
+
+
+@pytest.mark.parametrize("steps", [3, 4, 9])
+def test_samples_only_rows_with_a_successor(steps):
+  state = fill(steps, 4)
+  batch = jax.jit(replay.sample, static_argnums=2)(state, jax.random.PRNGKey(0), 2000)
+  t = np.asarray(batch.reward).astype(int)
+  newest = steps - 1
+  oldest = max(0, steps - 4)
+  assert t.min() >= oldest and t.max() <= newest - 1  # the newest row is never sampled
+  assert set(t) == set(range(oldest, newest))  # every valid row is reachable
+  # next obs = the obs stored one row later in the same env column, wrap-around included.
+  env = np.asarray(batch.obs["sensor"][:, 0]) % 100
+  np.testing.assert_array_equal(batch.obs["sensor"][:, 0], 100 * t + env)
+  np.testing.assert_array_equal(batch.next_obs["sensor"][:, 0], 100 * (t + 1) + env)
+  np.testing.assert_array_equal(batch.next_obs["image"][:, 0, 0, 0], (10 * (t + 1) + env) % 256)
+  np.testing.assert_allclose(batch.action[:, 0], t / 100.0, rtol=1e-6)
+  assert set(env) == set(range(N))
+
+
+def test_termination_discount_zero_and_truncation_masked():
+  state = fill(8, 8, done_at=(2,), trunc_at=(5,))
+  batch = replay.sample(state, jax.random.PRNGKey(1), 2000)
+  t = np.asarray(batch.reward).astype(int)
+  np.testing.assert_array_equal(batch.discount, np.where(t == 2, 0.0, 1.0))
+  np.testing.assert_array_equal(batch.weight, np.where(t == 5, 0.0, 1.0))
+  # Across a boundary the successor is the next episode's first obs (row t+1), used only via the masks.
+  env = np.asarray(batch.obs["sensor"][:, 0]) % 100
+  np.testing.assert_array_equal(batch.next_obs["sensor"][:, 0], 100 * (t + 1) + env)
+
+
+def test_mark_newest_truncated():
+  state = replay.mark_newest_truncated(fill(6, 4))
+  np.testing.assert_array_equal(state.data.truncated[:, 0], [0, 1, 0, 0])  # row 1 holds step 5
+
+
+def test_estimate_bytes_and_refusal():
+  spec = {"image": jax.ShapeDtypeStruct((64, 64, 4), jnp.uint8), "sensor": jax.ShapeDtypeStruct((16,), jnp.float32)}
+  per_row = 64 * 64 * 4 + 16 * 4 + 2 * 4 + 3 * 4
+  assert replay.estimate_bytes(spec, 1000) == 1000 * per_row
+  with pytest.raises(MemoryError, match=r"replay_capacity=[\d,]+") as err:
+    replay.check_fits(spec, 10**10)
+  assert "GiB" in str(err.value)
+  assert replay.check_fits(spec, 1000) == 1000 * per_row
