@@ -1,0 +1,56 @@
+# rsdrl: `make train` and `make test` install everything they need into .venv first.
+SHELL := /bin/bash
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed-stamp
+PYTHON ?= python3
+
+ALGO ?= sac
+OBS ?= fusion
+ENV ?= CarTrack
+SEED ?= 0
+STEPS ?=
+NUM_ENVS ?=
+RUN ?=
+RESUME ?= 0
+OVERRIDES ?=
+# Extra pip extras, e.g. EXTRAS=cuda on a GPU machine.
+EXTRAS ?=
+
+.PHONY: help install train test test-fast eval bench-env bench-train frames clean
+
+help:  ## list the targets
+	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | sed 's/:.*## /\t/' | column -t -s $$'\t'
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[dev$(if $(EXTRAS),$(comma)$(EXTRAS))]'
+	touch $(STAMP)
+comma := ,
+
+install: $(STAMP)  ## create .venv and install the project (EXTRAS=cuda for a GPU)
+
+train: $(STAMP)  ## train an agent: ALGO=sac|ddpg OBS=fusion|image|sensor SEED STEPS NUM_ENVS RUN RESUME=1 OVERRIDES="key=value ..."
+	$(PY) -m train --algo $(ALGO) --obs $(OBS) --env $(ENV) --seed $(SEED) \
+	  $(if $(STEPS),--steps $(STEPS)) $(if $(NUM_ENVS),--num-envs $(NUM_ENVS)) \
+	  $(if $(RUN),--run $(RUN)) $(if $(filter 1,$(RESUME)),--resume) \
+	  $(foreach o,$(OVERRIDES),--set $(o))
+
+test: $(STAMP)  ## the whole test suite (slow cases included), as CI runs it
+	$(PY) -m pytest -n 2 -q tests
+
+test-fast: $(STAMP)  ## the test suite without the slow cases
+	$(PY) -m pytest -n 2 -q -m "not slow" tests
+
+eval: $(STAMP)  ## evaluate a run on the held-out routes: RUN=runs/...
+	$(PY) -m eval --run $(RUN)
+
+bench-env: $(STAMP)  ## env steps/s (physics, sensor, fusion) at several batch sizes -> docs/results/bench_env_<device>.json
+	$(PY) -m eval.bench_env
+
+frames: $(STAMP)  ## write camera frames to docs/frames/*.png
+	$(PY) -m eval.frames
+
+clean:  ## remove the virtual environment
+	rm -rf $(VENV)

@@ -1,0 +1,1 @@
+"""rsdrl evaluation: held-out route sweeps, RMSE tables, camera frames and benchmarks."""
