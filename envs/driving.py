@@ -247,7 +247,8 @@ class CarTrack(Env):
         route_length = jax.random.uniform(k_len, (), minval=cfg.route_min, maxval=cfg.route_max)
         pos, heading = track_lib.point_at(track, start_arc)
 
-        d = self._template
+        # The barrier keeps XLA from constant-folding renders of the template at compile time.
+        d = jax.lax.optimization_barrier(self._template)
         qpos = d.qpos.at[0:2].set(pos).at[3:7].set(_quat_yaw(heading))
         qvel = jnp.zeros_like(d.qvel).at[0:2].set(cfg.start_speed * jnp.array([jnp.cos(heading), jnp.sin(heading)]))
         qvel = qvel.at[self._spin_dofs].set(cfg.start_speed / car.WHEEL_RADIUS)

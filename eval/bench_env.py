@@ -1,0 +1,120 @@
+"""Env throughput benchmark: env steps per second for physics only, obs="sensor" and obs="fusion".
+
+    python -m eval.bench_env [--batch 64 256] [--steps 20] [--out docs/results]
+
+Each case jits a `lax.scan` of `--steps` vectorised env steps (auto-reset on, as in training)
+and times it after a warm-up call. "physics" is the car's MJX step alone (the control period's
+physics substeps, no track logic, no observation); "sensor" and "fusion" are full env steps
+(physics, track projection, reward, termination, auto-reset and the observation, with the
+64x64 RGB-D camera for fusion); "camera" is the render alone. Writes
+bench_env_<backend>.json naming the machine, the device and the commit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import time
+
+import jax
+import jax.numpy as jnp
+from mujoco import mjx
+
+import envs
+
+
+def _time(fn, *args, repeats: int = 3) -> float:
+    jax.block_until_ready(fn(*args))  # compile and warm up
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        best = min(best, time.perf_counter() - start)
+    return best
+
+
+def bench_case(case: str, batch: int, steps: int, size: int) -> dict:
+    obs = {"physics": "sensor", "sensor": "sensor", "fusion": "fusion", "camera": "fusion"}[case]
+    env = envs.wrap_for_training(envs.load("CarTrack", config_overrides={
+        "obs": obs, "image_height": size, "image_width": size}))
+    bare = env.unwrapped
+    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), batch))
+    action = jnp.tile(jnp.array([[0.2, 0.05]]), (batch, 1))
+
+    if case == "physics":
+        model = bare._model
+
+        def physics(d):
+            d = d.replace(ctrl=jnp.array([0.05, 0.05, 0.6, 0.6]))
+            return jax.lax.fori_loop(0, bare.config.substeps, lambda _, x: mjx.step(model, x), d)
+
+        @jax.jit
+        def run(d):
+            return jax.lax.scan(lambda d, _: (jax.vmap(physics)(d), None), d, None, length=steps)[0]
+
+        seconds = _time(run, state.pipeline_state)
+    elif case == "camera":
+        @jax.jit
+        def run(s):
+            def body(acc, i):
+                # Move the cars a little each step so that XLA cannot hoist the render.
+                d = s.pipeline_state
+                moved = s.replace(pipeline_state=d.replace(qpos=d.qpos.at[:, 0].add(0.01 * i)))
+                rgb, depth = jax.vmap(bare.render)(moved)
+                return acc + depth[:, 0, 0].sum() + i, None
+            return jax.lax.scan(body, jnp.float32(0), jnp.arange(steps, dtype=jnp.float32))[0]
+
+        seconds = _time(run, state)
+    else:
+        @jax.jit
+        def run(s):
+            return jax.lax.scan(lambda s, _: (jax.vmap(env.step)(s, action), None), s, None, length=steps)[0]
+
+        seconds = _time(run, state)
+    return {"case": case, "batch": batch, "steps": steps, "image": size if obs == "fusion" else None,
+            "seconds": seconds, "env_steps_per_s": batch * steps / seconds}
+
+
+def machine_info() -> dict:
+    dev = jax.devices()[0]
+    try:
+        commit = subprocess.check_output(["git", "rev-parse", "HEAD"], text=True,
+                                         stderr=subprocess.DEVNULL).strip()
+    except (OSError, subprocess.CalledProcessError):
+        commit = os.environ.get("RSDRL_COMMIT", "unknown")
+    return {"host": platform.node(), "cpu_count": os.cpu_count(), "processor": platform.processor(),
+            "backend": jax.default_backend(), "device": getattr(dev, "device_kind", str(dev)),
+            "num_devices": jax.device_count(), "jax": jax.__version__, "commit": commit,
+            "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    gpu = jax.default_backend() == "gpu"
+    parser.add_argument("--batch", type=int, nargs="+",
+                        default=[1024, 4096, 16384, 32768] if gpu else [16, 64, 256])
+    parser.add_argument("--steps", type=int, default=50 if gpu else 20)
+    parser.add_argument("--size", type=int, default=64)
+    parser.add_argument("--cases", nargs="+", default=["physics", "sensor", "camera", "fusion"])
+    parser.add_argument("--out", default="docs/results")
+    args = parser.parse_args(argv)
+    info = machine_info()
+    results = []
+    for batch in args.batch:
+        for case in args.cases:
+            r = bench_case(case, batch, args.steps, args.size)
+            results.append(r)
+            print(f"{case:8s} batch {batch:6d}: {r['env_steps_per_s']:12,.0f} env steps/s "
+                  f"({r['seconds'] * 1e3 / args.steps:.2f} ms per step)", flush=True)
+    os.makedirs(args.out, exist_ok=True)
+    path = os.path.join(args.out, f"bench_env_{info['backend']}.json")
+    with open(path, "w") as f:
+        json.dump({"machine": info, "results": results}, f, indent=2)
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
