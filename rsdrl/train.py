@@ -91,6 +91,20 @@ def derive_sizes(config: Config, env, obs_spec) -> Sizes:
                action_size=env.action_size, replay_bytes=need)
 
 
+def check_obs_spec(obs_mode: str, obs_spec) -> None:
+  """The env's observation must be of the kind ``obs_mode`` names (see the module docstring)."""
+  is_image = lambda x: hasattr(x, "shape") and len(x.shape) == 3 and x.dtype == jnp.uint8  # noqa: E731
+  is_sensor = lambda x: hasattr(x, "shape") and len(x.shape) == 1  # noqa: E731
+  ok = {"fusion": lambda o: isinstance(o, dict) and set(o) == {"image", "sensor"} and is_image(o["image"])
+                            and is_sensor(o["sensor"]),
+        "image": is_image, "sensor": is_sensor}[obs_mode](obs_spec)
+  if not ok:
+    raise ValueError(f"config obs={obs_mode!r} expects "
+                     + {"fusion": '{"image": (H, W, 4) uint8, "sensor": (S,)}', "image": "(H, W, 4) uint8",
+                        "sensor": "(S,) float32"}[obs_mode]
+                     + f" per env, but the env gives {jax.tree.map(lambda x: (x.shape, str(x.dtype)), obs_spec)}")
+
+
 def _first(tree):
   return jax.tree.map(lambda x: x[:1], tree)
 
@@ -107,6 +121,7 @@ def make_train(config: Config, env) -> Trainer:
   reset_batch = lambda key: jax.vmap(env.reset)(jax.random.split(key, n))  # noqa: E731
   obs_spec = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype),
                           jax.eval_shape(reset_batch, jax.random.PRNGKey(0)).obs)
+  check_obs_spec(config.obs, obs_spec)
   sizes = derive_sizes(config, env, obs_spec)
   reset_shape = jax.eval_shape(reset_batch, jax.random.PRNGKey(0))
   episode_keys = frozenset(f"train/{k}" for k in reset_shape.metrics)

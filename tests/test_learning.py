@@ -1,0 +1,104 @@
+"""End-to-end learning on the probe env (known optimum) and trace counts of the jitted epoch."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rsdrl import train
+from tests import probe_env
+
+NUM_EVAL = 256
+
+
+def rollout_return(policy, obs_mode="sensor", key=jax.random.PRNGKey(123)):
+  """Mean first-episode return and goal rate of ``policy(obs, info) -> action`` on fixed routes."""
+  env = probe_env.load("Probe", {"obs": obs_mode})
+  state = jax.vmap(env.reset)(jax.random.split(key, NUM_EVAL))
+
+  def body(carry, _):
+    state, alive, ret, goal = carry
+    state = jax.vmap(env.step)(state, policy(state.obs, state.info))
+    ret = ret + alive * state.reward
+    goal = goal + alive * state.metrics["goal_reached"]
+    return (state, alive * (1 - state.done), ret, goal), None
+
+  init = (state, jnp.ones(NUM_EVAL), jnp.zeros(NUM_EVAL), jnp.zeros(NUM_EVAL))
+  (_, _, ret, goal), _ = jax.lax.scan(body, init, None, length=env.episode_length)
+  return float(ret.mean()), float(goal.mean())
+
+
+def optimal_policy(obs, info):
+  return jax.vmap(probe_env.optimal_action)(info["point"], info["target"])
+
+
+def train_probe(config, env, epochs=None):
+  trainer = train.make_train(config, env)
+  state = trainer.init(jax.random.PRNGKey(config.seed))
+  for _ in range(epochs or trainer.sizes.num_epochs):
+    state, metrics = trainer.epoch(state)
+  return trainer, state, jax.device_get(metrics)
+
+
+@pytest.fixture(scope="module")
+def optimum():
+  ret, goal = rollout_return(jax.jit(optimal_policy))
+  assert goal == 1.0
+  return ret
+
+
+@pytest.mark.parametrize("algo", ["sac", "ddpg"])
+def test_learns_probe_optimum(algo, tiny_config, probe, optimum):
+  config = tiny_config(algo=algo, obs="sensor", total_steps=12_800, hidden_sizes=(64, 64), batch_size=128)
+  trainer, state, metrics = train_probe(config, probe("sensor"))
+  assert trainer.traces["epoch"] == 1  # one trace over all the epochs
+  assert trainer.epoch._cache_size() == 1  # and one compiled executable (no silent recompiles)
+  agent_state = jax.tree.map(lambda x: x[0], state.seeds.agent)
+  act = jax.jit(lambda obs: trainer.agent.act(agent_state, obs, jax.random.PRNGKey(0), deterministic=True))
+  ret, goal = rollout_return(lambda obs, info: act(obs))
+  random_ret, _ = rollout_return(lambda obs, info: jnp.zeros((NUM_EVAL, 2)))
+  print(f"{algo}: learned return {ret:.3f}, optimum {optimum:.3f}, zero-action {random_ret:.3f}, goal {goal:.2f}")
+  assert goal >= 0.95
+  assert ret >= optimum - 0.1 * abs(optimum)
+  # Per-episode train stats and losses are reported and finite.
+  assert metrics["train/episodes_in_epoch"][0] > 0
+  assert np.isfinite(metrics["loss/critic"]).all() and np.isfinite(metrics["loss/actor"]).all()
+
+
+def test_learning_starts_and_trace_count(tiny_config, probe):
+  """Before learning_starts no gradient step is taken; the epoch traces once across epochs."""
+  config = tiny_config(algo="sac", steps_per_epoch=10, learning_starts=16 * 15, total_steps=16 * 40)
+  trainer = train.make_train(config, probe("sensor"))
+  state = trainer.init(jax.random.PRNGKey(0))
+  grad_steps = []
+  for _ in range(4):
+    state, m = trainer.epoch(state)
+    grad_steps.append(int(m["train/grad_steps_in_epoch"]))  # shared by the seeds
+  assert grad_steps == [0, 5 * 2, 10 * 2, 10 * 2]
+  assert int(state.seeds.agent.step[0]) == 50
+  assert int(state.iteration) == 40
+  assert int(state.seeds.buffer.count[0]) == 40
+  assert trainer.traces["epoch"] == 1 and trainer.epoch._cache_size() == 1
+
+
+def test_num_seeds_under_vmap(tiny_config, probe):
+  config = tiny_config(algo="ddpg", num_seeds=2, steps_per_epoch=10, learning_starts=32, total_steps=320)
+  _, state, metrics = train_probe(config, probe("sensor"), epochs=2)
+  assert metrics["loss/critic"].shape == (2,)
+  leaf = jax.tree.leaves(state.seeds.agent.actor_params)[0]
+  assert leaf.shape[0] == 2 and not np.allclose(leaf[0], leaf[1])
+
+
+@pytest.mark.slow
+def test_learns_probe_with_fusion(tiny_config, probe, optimum):
+  """The residual image branch and the fusion concat end to end (with random-shift augmentation)."""
+  obs, algo = "fusion", "sac"
+  config = tiny_config(algo=algo, obs=obs, total_steps=12_800, hidden_sizes=(64, 64), batch_size=128,
+                       block_channels=(4,), block_strides=(2,), augment=True)
+  trainer, state, _ = train_probe(config, probe(obs))
+  agent_state = jax.tree.map(lambda x: x[0], state.seeds.agent)
+  act = jax.jit(lambda obs: trainer.agent.act(agent_state, obs, jax.random.PRNGKey(0), deterministic=True))
+  ret, goal = rollout_return(lambda o, info: act(o), obs_mode=obs)
+  print(f"{algo}/{obs}: learned return {ret:.3f}, optimum {optimum:.3f}, goal {goal:.2f}")
+  assert goal >= 0.9
+  assert ret >= optimum - 0.15 * abs(optimum)
