@@ -388,6 +388,7 @@ def run(config: Config, env, run_dir: str | os.PathLike, resume: bool = False, l
   t_steady, steady_env, steady_grad, compile_s = 0.0, 0, 0, None
   total_env, total_grad = 0, 0
   metrics_host: dict = {}
+  record: dict = {}
   stopped_by = None
   episodes = int(np.sum(jax.device_get(state.seeds.episodes)))
   try:
@@ -450,5 +451,5 @@ def run(config: Config, env, run_dir: str | os.PathLike, resume: bool = False, l
           "backend": jax.default_backend(), "host": socket.gethostname(), "stopped_by": stopped_by}
   (run_dir / "perf.json").write_text(json.dumps(perf, indent=2))
   return {"env_steps": int(state.iteration) * sizes.num_envs, "episodes": episodes, "perf": perf,
-          "metrics": {k: _scalar(v) for k, v in metrics_host.items()}}
+          "metrics": record}
 

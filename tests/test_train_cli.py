@@ -140,3 +140,26 @@ def test_cli_subprocess_help():
   out = subprocess.run([sys.executable, "-m", "train", "--help"], cwd=ROOT, capture_output=True, text=True,
                        timeout=120)
   assert out.returncode == 0 and "--set KEY=VALUE" in out.stdout
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("obs", ["fusion", "image", "sensor"])
+def test_python_m_train_on_cartrack(obs, tmp_path):
+  """The real env end to end: a short ``python -m train`` run with tiny images in each OBS mode."""
+  run = tmp_path / "run"
+  argv = [sys.executable, "-m", "train", "--algo", "sac" if obs != "image" else "ddpg", "--obs", obs,
+          "--env", "CarTrack", "--steps", "200", "--num-envs", "4", "--run", str(run),
+          "--set", "env.image_height=16", "--set", "env.image_width=16", "--set", "steps_per_epoch=25",
+          "--set", "learning_starts=40", "--set", "batch_size=32", "--set", "hidden_sizes=32,32",
+          "--set", "block_channels=8", "--set", "block_strides=2", "--set", "replay_capacity=1000",
+          "--set", "updates_per_step=1", "--set", "progress=false",
+          # The eval rollout is a second compile of the env step: only in the cheap sensor mode.
+          "--set", f"eval_every={2 if obs == 'sensor' else 0}", "--set", "eval_steps=10", "--set", "eval_envs=2"]
+  out = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=300)
+  assert out.returncode == 0, out.stderr[-3000:]
+  assert "done: 200 env steps" in out.stdout
+  records = read_jsonl(run)
+  assert [r["env_steps"] for r in records] == [100, 200]
+  assert all(np.isfinite(records[-1][k]) for k in ("loss/critic", "loss/actor", "perf/env_sps"))
+  assert ("eval/episode_return" in records[-1]) == (obs == "sensor")
+  assert (run / "checkpoints" / "200").exists() and (run / "perf.json").exists()
