@@ -29,10 +29,11 @@ STEER_LOCK = math.radians(30.0)
 FOOTPRINT_RADIUS = 0.95
 FOOTPRINT_OFFSET = 1.15
 
-# Geom groups: what the camera casts against (ground and obstacles) and what it ignores (the
-# car itself, which is behind and below the camera anyway).
+# Geom groups: the ground, the car itself (never seen by its own camera, which sits above and
+# ahead of it) and the obstacles (what the camera casts `mjx.ray` against).
 GROUP_SCENE = 0
 GROUP_CAR = 1
+GROUP_OBSTACLE = 2
 
 
 def mjcf(
@@ -46,7 +47,7 @@ def mjcf(
     obstacles = "\n".join(
         f'    <body name="obstacle{i}" mocap="true" pos="{1000.0 + 10 * i} 0 {obstacle_size}">\n'
         f'      <geom name="obstacle{i}" type="box" size="{obstacle_size} {obstacle_size} {obstacle_size}" '
-        f'group="{GROUP_SCENE}" contype="0" conaffinity="0" material="obstacle"/>\n'
+        f'group="{GROUP_OBSTACLE}" contype="0" conaffinity="0" material="obstacle"/>\n'
         f"    </body>"
         for i in range(num_obstacles)
     )

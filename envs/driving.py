@@ -33,6 +33,7 @@ Image, shape (H, W, 4), uint8: RGB, then depth along the ray scaled as 255 * dep
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import jax
@@ -68,6 +69,7 @@ class Config:
     camera_mount: tuple = (0.8, 0.0, 0.9)  # chassis frame [m]; the chassis origin is 0.45 m up
     camera_pitch_deg: float = 12.0
     max_depth: float = 50.0
+    camera_ground_with_mjx_ray: bool = False  # cast the ground plane with mjx.ray (slower, same image)
     # Physics.
     timestep: float = 0.01  # physics step [s]
     substeps: int = 4  # physics steps per control step (control period 0.04 s)
@@ -128,6 +130,13 @@ class Config:
             raise ValueError(f"fov_deg must be in (0, 170), got {self.fov_deg}")
         if len(tuple(self.camera_mount)) != 3:
             raise ValueError(f"camera_mount must be 3 numbers (x, y, z), got {self.camera_mount!r}")
+
+
+@functools.lru_cache(maxsize=4)
+def _cached_road_map(split: str, count: int, track_kwargs: tuple) -> track_lib.RoadMap:
+    """Road maps of a named layout bank, built once per process (a few seconds on a CPU)."""
+    bank = track_lib.bank(track_lib.layout_seeds(split, count), **dict(track_kwargs))
+    return track_lib.build_road_map(bank)
 
 
 def _quat_yaw(yaw: jax.Array) -> jax.Array:
@@ -192,11 +201,17 @@ class CarTrack(Env):
                                          tuple(config.camera_mount), config.camera_pitch_deg,
                                          config.max_depth)
             ground = name2id(mujoco.mjtObj.mjOBJ_GEOM, "ground")
-            # Enough centreline segments to cover the camera's range ahead of the car.
-            spacing = 2 * np.pi * config.track_radius * 1.2 / config.num_waypoints
-            window = int(np.ceil(config.max_depth * 1.3 / spacing)) + 6
-            self._camera = camera_lib.RayCamera(spec, self._model, ground, car.GROUP_SCENE,
-                                                window=min(window, config.num_waypoints), behind=4)
+            self._camera = camera_lib.RayCamera(
+                spec, self._model, ground, car.GROUP_SCENE, car.GROUP_OBSTACLE,
+                ground_with_mjx_ray=config.camera_ground_with_mjx_ray,
+                noise=config.randomize_weather)
+            # Enough centreline segments to cover the camera's range ahead of the car (used
+            # for random layouts, which have no precomputed road map).
+            spacing = 2 * np.pi * config.track_radius * 0.8 / config.num_waypoints
+            window = int(np.ceil(config.max_depth * 1.2 / spacing)) + 6
+            self._road_window = min(window, config.num_waypoints)
+            self._road_map = (None if self._bank is None else
+                              _cached_road_map(config.layouts, self.num_layouts, tuple(sorted(track_kwargs.items()))))
 
     # ---- brax Env interface -----------------------------------------------------------------
     @property
@@ -239,6 +254,7 @@ class CarTrack(Env):
         if self._bank is None:
             seed = _RANDOM_SEED_OFFSET + jax.random.randint(k_layout, (), 0, 2**30)
             track = track_lib.generate(seed, **self._track_kwargs)
+            layout = jnp.int32(0)
         else:
             if layout is None:
                 layout = jax.random.randint(k_layout, (), 0, self.num_layouts)
@@ -262,6 +278,7 @@ class CarTrack(Env):
         zero = jnp.float32(0.0)
         info: dict[str, Any] = {
             "rng": k_next,
+            "layout": jnp.asarray(layout, jnp.int32),
             "track": track,
             "track_index": proj.index,
             "arc": proj.arc,
@@ -398,8 +415,15 @@ class CarTrack(Env):
         d, info = state.pipeline_state, state.info
         rot = _quat_to_mat(d.qpos[3:7])
         origin = jnp.concatenate([d.qpos[0:2], d.qpos[2:3]]) + rot @ jnp.asarray(self.config.camera_mount)
-        return self._camera.render(d, origin, rot, info["track"], info["track_index"],
-                                   info["weather"], jax.random.fold_in(info["rng"], 7))
+        track = info["track"]
+        if self._road_map is not None:
+            lookup = lambda pts: track_lib.sample_road_map(self._road_map, info["layout"], pts)
+        else:
+            def lookup(pts):
+                lateral, arc = track_lib.road_field(track, pts, info["track_index"], self._road_window, 4)
+                return lateral, track_lib.dash_phase(track, arc)
+        return self._camera.render(d, origin, rot, lookup, track.lane_width, info["weather"],
+                                   jax.random.fold_in(info["rng"], 7))
 
     def observe(self, state: State) -> State:
         """Fills `state.obs` from the current physics and track state."""

@@ -160,21 +160,21 @@ def road_field(track: Track, points: jax.Array, index: jax.Array, window: int, b
     pixels farther along the track than the window reaches are beyond the far plane anyway.
     Coarse to fine: the nearest of every second waypoint in the window, then the four
     segments around it are tested exactly. The coarse search is a `min` over packed integers
-    (squared distance in the high bits, the slot in the low 6) because a plain argmin is a
+    (squared distance in the high bits, the slot in the low 7) because a plain argmin is a
     variadic reduce that XLA does not vectorise on CPU (measured 8x slower); the packing
-    costs 2^-17 relative precision in the comparison, far below a pixel.
+    costs 2^-16 relative precision in the comparison, far below a pixel.
     """
     n = track.points.shape[0]
     coarse = (window + 1) // 2
-    if coarse > 64:
-        raise ValueError(f"road_field window must be <= 128 waypoints, got {window}")
+    if coarse > 128:
+        raise ValueError(f"road_field window must be <= 256 waypoints, got {window}")
     first = index - behind
     idx = (first + 2 * jnp.arange(coarse)) % n
     way = track.points[idx]  # (K, 2)
     d2 = ((points[:, None, 0] - way[None, :, 0]) ** 2
           + (points[:, None, 1] - way[None, :, 1]) ** 2)  # (P, K)
-    packed = (jax.lax.bitcast_convert_type(d2.astype(jnp.float32), jnp.int32) & ~63) | jnp.arange(coarse)
-    nearest = first + 2 * (jnp.min(packed, axis=-1) & 63)  # (P,) unwrapped waypoint index
+    packed = (jax.lax.bitcast_convert_type(d2.astype(jnp.float32), jnp.int32) & ~127) | jnp.arange(coarse)
+    nearest = first + 2 * (jnp.min(packed, axis=-1) & 127)  # (P,) unwrapped waypoint index
     spacing = track.length / n
 
     def on_segment(start):
@@ -209,3 +209,65 @@ def point_at(track: Track, arc: jax.Array, lateral: jax.Array | float = 0.0):
     t = t / jnp.linalg.norm(t)
     normal = jnp.stack([-t[1], t[0]])
     return p + lateral * normal, jnp.arctan2(t[1], t[0])
+
+
+def dash_phase(track: Track, arc: jax.Array, period: float = 6.0) -> jax.Array:
+    """sin of the centre line's dash phase: > 0 on a dash. The period is stretched so that a
+    whole number of dash cycles fits the loop, which keeps the pattern seamless at arc 0."""
+    cycles = jnp.maximum(jnp.round(track.length / period), 1.0)
+    return jnp.sin(2 * jnp.pi * arc * cycles / track.length)
+
+
+class RoadMap(NamedTuple):
+    """Precomputed top-down road maps of a bank of layouts, for the camera's ground lookup.
+
+    Each layout gets a square grid over its bounding box holding, per cell centre, the signed
+    lateral offset from the centreline (clipped to +-`clip` m) and the dash phase of the centre
+    line. Both are smooth near the road, so bilinear interpolation reproduces them to well
+    under a centimetre there (tested against `road_field`), and one lookup is four gathers per
+    pixel instead of a nearest-segment search.
+    """
+
+    field: jax.Array  # (L, G, G, 2) float32: lateral [m], dash phase
+    origin: jax.Array  # (L, 2) float32 world position of cell (0, 0) [m]
+    resolution: float  # cell size [m]
+
+
+def build_road_map(tracks: Track, resolution: float = 0.5, clip: float = 6.0,
+                   margin: float = 10.0) -> RoadMap:
+    """Road maps for a bank of layouts (leading axis = layout)."""
+    lo = jnp.min(tracks.points, axis=1) - margin  # (L, 2)
+    hi = jnp.max(tracks.points, axis=1) + margin
+    size = int(np.ceil(float(jnp.max(hi - lo)) / resolution)) + 1
+    n = tracks.points.shape[1]
+    offsets = jnp.arange(size, dtype=jnp.float32) * resolution
+
+    def one(track, origin):
+        def row(y):
+            pts = jnp.stack([origin[0] + offsets, jnp.full((size,), origin[1] + y)], -1)
+            lateral, arc = road_field(track, pts, jnp.int32(0), window=n, behind=0)
+            return jnp.stack([jnp.clip(lateral, -clip, clip), dash_phase(track, arc)], -1)
+
+        return jax.lax.map(row, offsets)  # (G rows = y, G cols = x, 2)
+
+    field = jax.jit(jax.vmap(one))(tracks, lo)
+    return RoadMap(field, lo.astype(jnp.float32), float(resolution))
+
+
+def sample_road_map(road_map: RoadMap, layout: jax.Array, points: jax.Array):
+    """Bilinear lookup of (lateral [m], dash phase) at world points (P, 2) on one layout.
+    Points off the map read as far off-road."""
+    field = road_map.field[layout]  # (G, G, 2)
+    size = field.shape[0]
+    uv = (points - road_map.origin[layout]) / road_map.resolution
+    inside = jnp.all((uv >= 0) & (uv <= size - 1), axis=-1)
+    uv = jnp.clip(uv, 0, size - 1.001)
+    ij = jnp.floor(uv).astype(jnp.int32)
+    f = uv - ij
+    x0, y0 = ij[:, 0], ij[:, 1]
+    c00, c01 = field[y0, x0], field[y0, x0 + 1]
+    c10, c11 = field[y0 + 1, x0], field[y0 + 1, x0 + 1]
+    fx, fy = f[:, :1], f[:, 1:]
+    value = (c00 * (1 - fx) + c01 * fx) * (1 - fy) + (c10 * (1 - fx) + c11 * fx) * fy
+    lateral = jnp.where(inside, value[:, 0], 1e3)
+    return lateral, value[:, 1]

@@ -20,7 +20,7 @@ class Weather:
     brightness: jax.Array  # () multiplies the final colour
     fog: jax.Array  # () fog density [1/m]: fog fraction = 1 - exp(-fog * depth)
     fog_colour: jax.Array  # (3,)
-    noise: jax.Array  # () std of additive Gaussian pixel noise (on the [0, 1] scale)
+    noise: jax.Array  # () std of additive uniform pixel noise (on the [0, 1] scale)
 
 
 def default() -> Weather:

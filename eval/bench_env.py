@@ -6,7 +6,10 @@ Each case jits a `lax.scan` of `--steps` vectorised env steps (auto-reset on, as
 and times it after a warm-up call. "physics" is the car's MJX step alone (the control period's
 physics substeps, no track logic, no observation); "sensor" and "fusion" are full env steps
 (physics, track projection, reward, termination, auto-reset and the observation, with the
-64x64 RGB-D camera for fusion); "camera" is the render alone. Writes
+64x64 RGB-D camera for fusion; "fusion_obstacles" on CarTrackObstacles: three obstacles cast
+with mjx.ray, randomised weather with pixel noise); "camera" is the render alone, and
+"camera_cast", "camera_mjx_ground", "camera_obstacles" break it down (the ray casts alone, the
+ground cast with mjx.ray instead of in closed form, with obstacles and noise). Writes
 bench_env_<backend>.json naming the machine, the device and the commit.
 """
 
@@ -36,10 +39,23 @@ def _time(fn, *args, repeats: int = 3) -> float:
     return best
 
 
+_CASES = {
+    # case: (env name, obs, extra overrides)
+    "physics": ("CarTrack", "sensor", {}),
+    "sensor": ("CarTrack", "sensor", {}),
+    "fusion": ("CarTrack", "fusion", {}),
+    "fusion_obstacles": ("CarTrackObstacles", "fusion", {}),
+    "camera": ("CarTrack", "fusion", {}),
+    "camera_cast": ("CarTrack", "fusion", {}),
+    "camera_mjx_ground": ("CarTrack", "fusion", {"camera_ground_with_mjx_ray": True}),
+    "camera_obstacles": ("CarTrackObstacles", "fusion", {}),
+}
+
+
 def bench_case(case: str, batch: int, steps: int, size: int) -> dict:
-    obs = {"physics": "sensor", "sensor": "sensor", "fusion": "fusion", "camera": "fusion"}[case]
-    env = envs.wrap_for_training(envs.load("CarTrack", config_overrides={
-        "obs": obs, "image_height": size, "image_width": size}))
+    name, obs, extra = _CASES[case]
+    env = envs.wrap_for_training(envs.load(name, config_overrides={
+        "obs": obs, "image_height": size, "image_width": size, **extra}))
     bare = env.unwrapped
     state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), batch))
     action = jnp.tile(jnp.array([[0.2, 0.05]]), (batch, 1))
@@ -56,15 +72,27 @@ def bench_case(case: str, batch: int, steps: int, size: int) -> dict:
             return jax.lax.scan(lambda d, _: (jax.vmap(physics)(d), None), d, None, length=steps)[0]
 
         seconds = _time(run, state.pipeline_state)
-    elif case == "camera":
+    elif case.startswith("camera"):
+        if case == "camera_cast":
+            def image(s):
+                d = s.pipeline_state
+                rot = envs.driving._quat_to_mat(d.qpos[3:7])
+                origin = d.qpos[0:3] + rot @ jnp.asarray(bare.config.camera_mount)
+                dist, geom = bare._camera.depth_and_geom(d, origin, rot)
+                return dist + geom
+        else:
+            def image(s):
+                rgb, depth = bare.render(s)
+                return rgb.sum(-1) + depth
+
         @jax.jit
         def run(s):
             def body(acc, i):
-                # Move the cars a little each step so that XLA cannot hoist the render.
+                # Move the cars a little each step so that XLA cannot hoist the render, and
+                # reduce every pixel so that none of it is dead code.
                 d = s.pipeline_state
                 moved = s.replace(pipeline_state=d.replace(qpos=d.qpos.at[:, 0].add(0.01 * i)))
-                rgb, depth = jax.vmap(bare.render)(moved)
-                return acc + depth[:, 0, 0].sum() + i, None
+                return acc + jax.vmap(image)(moved).sum(), None
             return jax.lax.scan(body, jnp.float32(0), jnp.arange(steps, dtype=jnp.float32))[0]
 
         seconds = _time(run, state)
@@ -74,8 +102,10 @@ def bench_case(case: str, batch: int, steps: int, size: int) -> dict:
             return jax.lax.scan(lambda s, _: (jax.vmap(env.step)(s, action), None), s, None, length=steps)[0]
 
         seconds = _time(run, state)
-    return {"case": case, "batch": batch, "steps": steps, "image": size if obs == "fusion" else None,
-            "seconds": seconds, "env_steps_per_s": batch * steps / seconds}
+    return {"case": case, "env": name, "batch": batch, "steps": steps,
+            "image": size if obs == "fusion" else None,
+            "seconds": seconds, "env_steps_per_s": batch * steps / seconds,
+            "ms_per_step": seconds * 1e3 / steps}
 
 
 def machine_info() -> dict:
@@ -98,7 +128,8 @@ def main(argv=None):
                         default=[1024, 4096, 16384, 32768] if gpu else [16, 64, 256])
     parser.add_argument("--steps", type=int, default=50 if gpu else 20)
     parser.add_argument("--size", type=int, default=64)
-    parser.add_argument("--cases", nargs="+", default=["physics", "sensor", "camera", "fusion"])
+    parser.add_argument("--cases", nargs="+", choices=sorted(_CASES),
+                        default=["physics", "sensor", "camera", "fusion", "fusion_obstacles"])
     parser.add_argument("--out", default="docs/results")
     args = parser.parse_args(argv)
     info = machine_info()

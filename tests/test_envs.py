@@ -370,3 +370,28 @@ def test_brax_training_wrappers_accept_the_env():
     assert state.obs.shape == (4, envs.SENSOR_SIZE)
     assert np.all(np.isfinite(np.asarray(state.obs)))
     assert "truncation" in state.info
+
+
+def test_closed_form_ground_matches_mjx_ray_and_road_map_matches_search():
+    base = {"obs": "fusion", "image_height": 16, "image_width": 16}
+    env = envs.load("CarTrack", config_overrides=base)
+    with_ray = envs.load("CarTrack", config_overrides={**base, "camera_ground_with_mjx_ray": True})
+    state = env.reset(jax.random.PRNGKey(0))
+    d = state.pipeline_state
+    rot = envs.driving._quat_to_mat(d.qpos[3:7])
+    origin = d.qpos[0:3] + rot @ jnp.asarray(env.config.camera_mount)
+    a_dist, a_geom = env._camera.depth_and_geom(d, origin, rot)
+    b_dist, b_geom = with_ray._camera.depth_and_geom(d, origin, rot)
+    np.testing.assert_array_equal(a_geom, b_geom)
+    np.testing.assert_allclose(a_dist, b_dist, rtol=1e-5)
+    # The precomputed road map gives the windowed search's lateral offset near the road.
+    track, layout = state.info["track"], state.info["layout"]
+    idx = state.info["track_index"]
+    pts = track.points[(idx + 8) % track.points.shape[0]] + 3.0 * jax.random.normal(jax.random.PRNGKey(1), (400, 2))
+    lat_map, dash_map = track_lib.sample_road_map(env._road_map, layout, pts)
+    lat_search, arc = track_lib.road_field(track, pts, idx, 40, 4)
+    near = np.abs(np.asarray(lat_search)) < 5.0  # the map clips beyond 6 m (all grass)
+    assert near.sum() > 200
+    np.testing.assert_allclose(np.asarray(lat_map)[near], np.asarray(lat_search)[near], atol=0.02)
+    agree = (np.asarray(dash_map) > 0) == (np.asarray(track_lib.dash_phase(track, arc)) > 0)
+    assert agree.mean() > 0.97  # differs only within a cell of a dash's ends
