@@ -30,7 +30,7 @@ import numpy as np
 from flax import serialization, struct
 
 from rsdrl import agents, replay
-from rsdrl.config import Config, validate
+from rsdrl.config import RESUMABLE_KEYS, Config, validate
 
 
 @struct.dataclass
@@ -276,15 +276,9 @@ def check_compatible(config: Config, meta: dict) -> None:
     return
   stored = Config.from_dict(meta["config"])
   diffs = [f"{k}: checkpoint {v!r} vs now {getattr(config, k)!r}" for k, v in stored.to_dict().items()
-           if k in config.to_dict() and config.to_dict()[k] != v and k not in _resumable()]
+           if config.to_dict()[k] != v and k not in RESUMABLE_KEYS]
   raise RunError("checkpoint was written with another config and cannot be resumed with this one; "
                  "differences: " + ("; ".join(diffs) or "(fingerprint only)"))
-
-
-def _resumable():
-  from rsdrl.config import RESUMABLE_KEYS
-
-  return RESUMABLE_KEYS
 
 
 def restore_checkpoint(mngr, state: TrainState, config: Config, sizes: Sizes, env) -> TrainState:

@@ -39,7 +39,7 @@ def sac_state():
 
 def test_sac_critic_loss_matches_numpy(sac_state):
   state, batch, key = sac_state, make_batch(), jax.random.PRNGKey(7)
-  loss, _ = sac.critic_loss(state.critic_params, state, batch, key)
+  loss, _ = jax.jit(sac.critic_loss)(state.critic_params, state, batch, key)
   nets = state.networks
   params = nets.actor_apply(state.actor_params, state.critic_params, batch.next_obs)
   raw = networks.tanh_gaussian(2).sample_no_postprocessing(params, key)
@@ -55,18 +55,19 @@ def test_sac_critic_loss_matches_numpy(sac_state):
 
 def test_sac_critic_loss_ignores_truncated_rows_and_terminal_next_obs(sac_state):
   batch, key = make_batch(), jax.random.PRNGKey(7)
-  loss, _ = sac.critic_loss(sac_state.critic_params, sac_state, batch, key)
+  critic_loss = jax.jit(sac.critic_loss)
+  loss, _ = critic_loss(sac_state.critic_params, sac_state, batch, key)
   # Garbage in masked rows (weight 0) and in the next obs of terminated rows changes nothing.
   bad = 1e3 * jnp.ones((B, S))
   next_obs = jnp.where(((batch.discount == 0) | (batch.weight == 0))[:, None], bad, batch.next_obs)
   obs = jnp.where((batch.weight == 0)[:, None], bad, batch.obs)
-  loss2, _ = sac.critic_loss(sac_state.critic_params, sac_state, batch._replace(obs=obs, next_obs=next_obs), key)
+  loss2, _ = critic_loss(sac_state.critic_params, sac_state, batch._replace(obs=obs, next_obs=next_obs), key)
   np.testing.assert_allclose(loss, loss2, rtol=1e-5)
 
 
 def test_sac_actor_loss_matches_numpy(sac_state):
   state, batch, key = sac_state, make_batch(), jax.random.PRNGKey(3)
-  loss, log_prob = sac.actor_loss(state.actor_params, state.critic_params, state, batch, key)
+  loss, log_prob = jax.jit(sac.actor_loss)(state.actor_params, state.critic_params, state, batch, key)
   params = state.networks.actor_apply(state.actor_params, state.critic_params, batch.obs)
   raw = networks.tanh_gaussian(2).sample_no_postprocessing(params, key)
   logp = np_tanh_gaussian_log_prob(params, raw)
@@ -100,7 +101,7 @@ def test_alpha_loss_value_and_fixed_alpha():
   log_prob = jnp.asarray([-1.0, 0.5])
   np.testing.assert_allclose(sac.alpha_loss(jnp.log(0.5), log_prob, -2.0), -np.log(0.5) * np.mean([-3.0, -1.5]))
   state = sac.init(jax.random.PRNGKey(1), jnp.zeros((1, S)), 2, CONFIG.replace(learn_alpha=False))
-  new, _ = sac.update(state, make_batch(), jax.random.PRNGKey(0))
+  new, _ = jax.jit(sac.update)(state, make_batch(), jax.random.PRNGKey(0))
   np.testing.assert_allclose(jnp.exp(new.log_alpha), 0.3, rtol=1e-6)
 
 
@@ -125,7 +126,7 @@ def ddpg_state():
 def test_ddpg_losses_match_numpy(ddpg_state):
   state, batch = ddpg_state, make_batch()
   nets = state.networks
-  loss, _ = ddpg.critic_loss(state.critic_params, state, batch)
+  loss, _ = jax.jit(ddpg.critic_loss)(state.critic_params, state, batch)
   next_a = np.tanh(np.asarray(nets.actor_apply(state.target_actor_params, None, batch.next_obs)))
   next_q = np.asarray(nets.critic_apply(state.target_critic_params, batch.next_obs, next_a))[:, 0]
   y = np.asarray(batch.reward) + 0.9 * np.asarray(batch.discount) * next_q
@@ -134,7 +135,7 @@ def test_ddpg_losses_match_numpy(ddpg_state):
   np.testing.assert_allclose(loss, 0.5 * (((q - y) ** 2) * w).sum() / w.sum(), rtol=1e-4)
   a = np.tanh(np.asarray(nets.actor_apply(state.actor_params, None, batch.obs)))
   expected_actor = -np.asarray(nets.critic_apply(state.critic_params, batch.obs, a))[:, 0].mean()
-  np.testing.assert_allclose(ddpg.actor_loss(state.actor_params, state.critic_params, state, batch),
+  np.testing.assert_allclose(jax.jit(ddpg.actor_loss)(state.actor_params, state.critic_params, state, batch),
                              expected_actor, rtol=1e-5)
 
 

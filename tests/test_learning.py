@@ -52,7 +52,8 @@ def test_learns_probe_optimum(algo, tiny_config, probe, optimum):
   config = tiny_config(algo=algo, obs="sensor", total_steps=12_800, hidden_sizes=(64, 64), batch_size=128)
   trainer, state, metrics = train_probe(config, probe("sensor"))
   assert trainer.traces["epoch"] == 1  # one trace over all the epochs
-  assert trainer.epoch._cache_size() == 1  # and one compiled executable (no silent recompiles)
+  if hasattr(trainer.epoch, "_cache_size"):  # private jax API: one compiled executable, no silent recompiles
+    assert trainer.epoch._cache_size() == 1
   agent_state = jax.tree.map(lambda x: x[0], state.seeds.agent)
   act = jax.jit(lambda obs: trainer.agent.act(agent_state, obs, jax.random.PRNGKey(0), deterministic=True))
   ret, goal = rollout_return(lambda obs, info: act(obs))
@@ -65,9 +66,9 @@ def test_learns_probe_optimum(algo, tiny_config, probe, optimum):
   assert np.isfinite(metrics["loss/critic"]).all() and np.isfinite(metrics["loss/actor"]).all()
 
 
-def test_learning_starts_and_trace_count(tiny_config, probe):
-  """Before learning_starts no gradient step is taken; the epoch traces once across epochs."""
-  config = tiny_config(algo="sac", steps_per_epoch=10, learning_starts=16 * 15, total_steps=16 * 40)
+def test_learning_starts_seeds_and_trace_count(tiny_config, probe):
+  """No gradient step before learning_starts; two seeds under vmap; the epoch traces once."""
+  config = tiny_config(algo="ddpg", num_seeds=2, steps_per_epoch=10, learning_starts=16 * 15, total_steps=16 * 40)
   trainer = train.make_train(config, probe("sensor"))
   state = trainer.init(jax.random.PRNGKey(0))
   grad_steps = []
@@ -75,18 +76,15 @@ def test_learning_starts_and_trace_count(tiny_config, probe):
     state, m = trainer.epoch(state)
     grad_steps.append(int(m["train/grad_steps_in_epoch"]))  # shared by the seeds
   assert grad_steps == [0, 5 * 2, 10 * 2, 10 * 2]
-  assert int(state.seeds.agent.step[0]) == 50
+  np.testing.assert_array_equal(state.seeds.agent.step, [50, 50])
   assert int(state.iteration) == 40
-  assert int(state.seeds.buffer.count[0]) == 40
-  assert trainer.traces["epoch"] == 1 and trainer.epoch._cache_size() == 1
-
-
-def test_num_seeds_under_vmap(tiny_config, probe):
-  config = tiny_config(algo="ddpg", num_seeds=2, steps_per_epoch=10, learning_starts=32, total_steps=320)
-  _, state, metrics = train_probe(config, probe("sensor"), epochs=2)
-  assert metrics["loss/critic"].shape == (2,)
+  np.testing.assert_array_equal(state.seeds.buffer.count, [40, 40])
+  assert m["loss/critic"].shape == (2,)
   leaf = jax.tree.leaves(state.seeds.agent.actor_params)[0]
   assert leaf.shape[0] == 2 and not np.allclose(leaf[0], leaf[1])
+  assert trainer.traces["epoch"] == 1
+  if hasattr(trainer.epoch, "_cache_size"):
+    assert trainer.epoch._cache_size() == 1
 
 
 @pytest.mark.slow

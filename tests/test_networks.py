@@ -11,7 +11,7 @@ import pytest
 from rsdrl import networks
 from rsdrl.config import Config
 
-B, H, W, S = 3, 16, 16, 16
+B, H, W, S = 3, 8, 8, 16
 
 
 def make_obs(mode, key=jax.random.PRNGKey(0)):
@@ -21,15 +21,15 @@ def make_obs(mode, key=jax.random.PRNGKey(0)):
   return {"fusion": {"image": image, "sensor": sensor}, "image": image, "sensor": sensor}[mode]
 
 
-CONFIG = Config(block_channels=(8, 16), block_strides=(2, 2), hidden_sizes=(32, 32))
+CONFIG = Config(block_channels=(4, 8), block_strides=(2, 2), hidden_sizes=(32, 32))
 
 
 @pytest.mark.parametrize("mode,size", [("fusion", 116), ("image", 100), ("sensor", 16)])
 def test_encoder_feature_sizes(mode, size):
   obs = make_obs(mode)
-  enc = networks.FusionEncoder(obs_mode=mode, block_channels=(8, 16), block_strides=(2, 2))
-  params = enc.init(jax.random.PRNGKey(1), obs)
-  feats = enc.apply(params, obs)
+  enc = networks.FusionEncoder(obs_mode=mode, block_channels=(4, 8), block_strides=(2, 2))
+  params = jax.jit(enc.init)(jax.random.PRNGKey(1), obs)
+  feats = jax.jit(enc.apply)(params, obs)
   assert feats.shape == (B, size)
   assert np.all(np.isfinite(feats))
   branches = set(params["params"])
@@ -40,17 +40,17 @@ def test_encoder_feature_sizes(mode, size):
 def test_q_and_actor_input_sizes(mode, size):
   nets = networks.make_networks(mode, 2, CONFIG, actor_out_size=4, num_critics=2)
   obs = make_obs(mode)
-  cparams = nets.critic_init(jax.random.PRNGKey(0), obs)
-  aparams = nets.actor_init(jax.random.PRNGKey(1), obs)
+  cparams = jax.jit(nets.critic_init)(jax.random.PRNGKey(0), obs)
+  aparams = jax.jit(nets.actor_init)(jax.random.PRNGKey(1), obs)
   assert nets.feature_size == size
   for i in range(2):
     # Q-network input: features + 2 actions (118 in fusion mode).
     assert cparams["params"][f"heads_{i}"]["hidden_0"]["kernel"].shape == (size + 2, 32)
   actor_mlp = [v for k, v in aparams["params"].items() if k.startswith("MLP")][0]
   assert actor_mlp["hidden_0"]["kernel"].shape == (size, 32)
-  q = nets.critic_apply(cparams, obs, jnp.zeros((B, 2)))
+  q = jax.jit(nets.critic_apply)(cparams, obs, jnp.zeros((B, 2)))
   assert q.shape == (B, 2)
-  assert nets.actor_apply(aparams, cparams, obs).shape == (B, 4)
+  assert jax.jit(nets.actor_apply)(aparams, cparams, obs).shape == (B, 4)
   # Paper design: Q1, Q2 and the actor each have their own encoder.
   assert {"encoders_0", "encoders_1"} <= set(cparams["params"])
   assert any(k.startswith("FusionEncoder") for k in aparams["params"])
@@ -69,13 +69,14 @@ def test_residual_block_zeroed_is_projection_shortcut(num_convs):
   x = jax.random.normal(jax.random.PRNGKey(0), (B, 8, 8, 4))
   conv = functools.partial(nn.Conv, padding="SAME")
   block = networks.ResidualBlock(features=6, conv=conv, act=nn.relu, strides=2, num_convs=num_convs)
-  params = _zero_residual(block.init(jax.random.PRNGKey(1), x), num_convs)
-  out = block.apply(params, x)
+  init = jax.jit(block.init)(jax.random.PRNGKey(1), x)
+  params = _zero_residual(init, num_convs)
+  out = jax.jit(block.apply)(params, x)
   shortcut = nn.Conv(6, (1, 1), strides=(2, 2), padding="SAME").apply({"params": params["params"]["shortcut"]}, x)
   assert out.shape == (B, 4, 4, 6)
   np.testing.assert_array_equal(out, shortcut)
   # And the residual path is not trivially zero at init.
-  assert not np.allclose(block.apply(block.init(jax.random.PRNGKey(1), x), x), shortcut)
+  assert not np.allclose(jax.jit(block.apply)(init, x), shortcut)
 
 
 def test_residual_block_identity_shortcut_when_shapes_match():
@@ -97,15 +98,16 @@ def test_shared_encoder_actor_reads_stop_gradient_features():
   config = CONFIG.replace(shared_encoder=True)
   nets = networks.make_networks("fusion", 2, config, actor_out_size=4, num_critics=2)
   obs = make_obs("fusion")
-  cparams = nets.critic_init(jax.random.PRNGKey(0), obs)
-  aparams = nets.actor_init(jax.random.PRNGKey(1), obs)
+  cparams = jax.jit(nets.critic_init)(jax.random.PRNGKey(0), obs)
+  aparams = jax.jit(nets.actor_init)(jax.random.PRNGKey(1), obs)
   assert "encoders_0" in cparams["params"] and "encoders_1" not in cparams["params"]
   assert not any(k.startswith("FusionEncoder") for k in aparams["params"])
-  grads = jax.grad(lambda c: nets.actor_apply(aparams, c, obs).sum())(cparams)
+  grads = jax.jit(jax.grad(lambda c: nets.actor_apply(aparams, c, obs).sum()))(cparams)
   assert all(np.all(g == 0) for g in jax.tree.leaves(grads))
   # But the actor output does depend on the critic encoder's parameters.
   bumped = jax.tree.map(lambda x: x + 0.1, cparams)
-  assert not np.allclose(nets.actor_apply(aparams, cparams, obs), nets.actor_apply(aparams, bumped, obs))
+  actor = jax.jit(nets.actor_apply)
+  assert not np.allclose(actor(aparams, cparams, obs), actor(aparams, bumped, obs))
 
 
 def test_random_shift_is_a_crop_of_the_padded_image():

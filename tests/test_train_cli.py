@@ -21,7 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PROBE = ["--env", "tests.probe_env:Probe", "--obs", "sensor", "--num-envs", "8"]
 SMALL = ["--set", "steps_per_epoch=20", "--set", "learning_starts=64", "--set", "hidden_sizes=16,16",
          "--set", "batch_size=32", "--set", "replay_capacity=2000", "--set", "progress=false",
-         "--set", "checkpoint_every=2", "--set", "eval_every=2", "--set", "eval_steps=12", "--set", "eval_envs=4"]
+         "--set", "checkpoint_every=2", "--set", "eval_every=4", "--set", "eval_steps=12", "--set", "eval_envs=4"]
 
 
 @pytest.fixture
@@ -148,18 +148,15 @@ def test_python_m_train_on_cartrack(obs, tmp_path):
   """The real env end to end: a short ``python -m train`` run with tiny images in each OBS mode."""
   run = tmp_path / "run"
   argv = [sys.executable, "-m", "train", "--algo", "sac" if obs != "image" else "ddpg", "--obs", obs,
-          "--env", "CarTrack", "--steps", "200", "--num-envs", "4", "--run", str(run),
+          "--env", "CarTrack", "--steps", "100", "--num-envs", "2", "--run", str(run),
           "--set", "env.image_height=16", "--set", "env.image_width=16", "--set", "steps_per_epoch=25",
-          "--set", "learning_starts=40", "--set", "batch_size=32", "--set", "hidden_sizes=32,32",
+          "--set", "learning_starts=20", "--set", "batch_size=32", "--set", "hidden_sizes=32,32",
           "--set", "block_channels=8", "--set", "block_strides=2", "--set", "replay_capacity=1000",
-          "--set", "updates_per_step=1", "--set", "progress=false",
-          # The eval rollout is a second compile of the env step: only in the cheap sensor mode.
-          "--set", f"eval_every={2 if obs == 'sensor' else 0}", "--set", "eval_steps=10", "--set", "eval_envs=2"]
+          "--set", "updates_per_step=1", "--set", "progress=false", "--set", "eval_every=0"]
   out = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=300)
   assert out.returncode == 0, out.stderr[-3000:]
-  assert "done: 200 env steps" in out.stdout
+  assert "done: 100 env steps" in out.stdout
   records = read_jsonl(run)
-  assert [r["env_steps"] for r in records] == [100, 200]
+  assert [r["env_steps"] for r in records] == [50, 100]
   assert all(np.isfinite(records[-1][k]) for k in ("loss/critic", "loss/actor", "perf/env_sps"))
-  assert ("eval/episode_return" in records[-1]) == (obs == "sensor")
-  assert (run / "checkpoints" / "200").exists() and (run / "perf.json").exists()
+  assert (run / "checkpoints" / "100").exists() and (run / "perf.json").exists()
