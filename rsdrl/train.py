@@ -304,7 +304,10 @@ def restore_checkpoint(mngr, state: TrainState, config: Config, sizes: Sizes, en
   env_state = jax.jit(jax.vmap(lambda k: jax.vmap(env.reset)(jax.random.split(k, sizes.num_envs))))(env_keys)
   seeds = seeds.replace(agent=agent_state, buffer=buffer, key=key, env_state=env_state,
                         episodes=jnp.asarray(restored["episodes"], jnp.int32))
-  return TrainState(seeds, iteration, jnp.asarray(learn_from, jnp.int32))
+  state = TrainState(seeds, iteration, jnp.asarray(learn_from, jnp.int32))
+  # Commit every leaf to the device like jit outputs are: a mix of committed and uncommitted
+  # arrays would make the first and second epoch calls compile separately.
+  return jax.device_put(state, jax.devices()[0])
 
 
 
@@ -442,7 +445,10 @@ def run(config: Config, env, run_dir: str | os.PathLike, resume: bool = False, l
           "env_sps_incl_compile": total_env / wall, "grad_sps_incl_compile": total_grad / wall,
           "first_epoch_s": compile_s, "wall_s": wall, "env_steps": total_env, "grad_steps": total_grad,
           "num_envs": sizes.num_envs, "num_seeds": sizes.num_seeds, "device": dev.device_kind,
-          "backend": jax.default_backend(), "host": socket.gethostname(), "stopped_by": stopped_by}
+          "backend": jax.default_backend(), "host": socket.gethostname(), "stopped_by": stopped_by,
+          "epoch_traces": trainer.traces["epoch"],
+          # Compiled executables of the epoch (private jax API, None where absent): 1 means no recompiles.
+          "epoch_executables": trainer.epoch._cache_size() if hasattr(trainer.epoch, "_cache_size") else None}
   (run_dir / "perf.json").write_text(json.dumps(perf, indent=2))
   return {"env_steps": int(state.iteration) * sizes.num_envs, "episodes": episodes, "perf": perf,
           "metrics": record}

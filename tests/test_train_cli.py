@@ -83,6 +83,8 @@ def test_short_run_outputs_resume_and_refusals(tmp_path, capsys):
   assert "resumed" in capsys.readouterr().out
   steps = [r["env_steps"] for r in read_jsonl(run)]
   assert steps == [160, 320, 480, 640, 800, 960]
+  perf = json.loads((run / "perf.json").read_text())
+  assert perf["epoch_traces"] == 1 and perf["epoch_executables"] in (1, None)  # restored state: no recompile
 
   # Another algo on this checkpoint is refused, naming the difference.
   assert cli.main(["--run", str(run), "--resume", "--algo", "ddpg"]) == 1
