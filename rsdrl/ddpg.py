@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import chex
 import jax
 import jax.numpy as jnp
 import optax
@@ -85,6 +86,8 @@ def actor_loss(actor_params, critic_params, state: DDPGState, batch: Batch):
 
 def update(state: DDPGState, batch: Batch, key: jax.Array):
   cfg = state.config
+  chex.assert_shape(batch.action, (batch.reward.shape[0], state.action_size))
+  chex.assert_rank([batch.reward, batch.discount, batch.weight], 1)
   k_aug1, k_aug2 = jax.random.split(key)
   if cfg.augment:
     batch = batch._replace(obs=nets_lib.augment_obs(k_aug1, batch.obs, cfg.obs),

@@ -21,6 +21,7 @@ import math
 import os
 from typing import Any, NamedTuple
 
+import chex
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -102,8 +103,11 @@ def init(obs_example, action_size: int, capacity: int, num_envs: int) -> ReplayS
 
 def insert(state: ReplayState, obs, action, reward, terminated, truncated) -> ReplayState:
   """Writes one row (all envs) at ``insert_pos``; each argument has a leading num_envs axis."""
+  cap, num_envs = state.data.reward.shape
+  chex.assert_shape(action, (num_envs, state.data.action.shape[-1]))
+  chex.assert_shape([reward, terminated, truncated], (num_envs,))
+  chex.assert_trees_all_equal_shapes(obs, jax.tree.map(lambda x: x[0], state.data.obs))
   row = Row(obs, action, reward, terminated.astype(jnp.float32), truncated.astype(jnp.float32))
-  cap = state.data.reward.shape[0]
 
   def put(buf, x):
     x = jnp.asarray(x, buf.dtype)[None]

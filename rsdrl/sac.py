@@ -22,6 +22,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import chex
 import jax
 import jax.numpy as jnp
 import optax
@@ -134,6 +135,8 @@ def polyak(target, online, tau: float):
 def update(state: SACState, batch: Batch, key: jax.Array):
   """One gradient step of Alg. 1 on ``batch``; returns (new state, metrics)."""
   cfg = state.config
+  chex.assert_shape(batch.action, (batch.reward.shape[0], state.action_size))
+  chex.assert_rank([batch.reward, batch.discount, batch.weight], 1)
   k_aug1, k_aug2, k_critic, k_actor = jax.random.split(key, 4)
   if cfg.augment:
     batch = batch._replace(obs=nets_lib.augment_obs(k_aug1, batch.obs, cfg.obs),
