@@ -18,13 +18,22 @@ from rsdrl.config import ALGOS, FIELDS, OBS_MODES, Config, parse_overrides, vali
 _CLI_KEYS = {"algo": "algo", "obs": "obs", "env": "env", "seed": "seed", "steps": "total_steps", "num_envs": "num_envs"}
 
 
+_NONE_MEANS = {"critic_learning_rate": "= learning_rate", "alpha_learning_rate": "= learning_rate",
+               "target_entropy": "= -action_size (-2)"}
+
+
 def _config_table() -> str:
+  from rsdrl.configs import BACKEND_PRESETS, REPLAY_CAPACITY
+
+  presets = {k: f"gpu {BACKEND_PRESETS['gpu'][k]:,} / cpu {BACKEND_PRESETS['cpu'][k]:,}" for k in BACKEND_PRESETS["cpu"]}
+  presets["replay_capacity"] = (f"gpu {REPLAY_CAPACITY[('gpu', True)]:,} / cpu {REPLAY_CAPACITY[('cpu', False)]:,} "
+                                f"(sensor), {REPLAY_CAPACITY[('cpu', True)]:,} (with images)")
   lines = []
   for name, f in FIELDS.items():
     if name == "env_overrides":
       continue
-    default = f.default
-    lines.append(f"  {name:<22} {'(backend preset)' if default is None else repr(default)}")
+    shown = repr(f.default) if f.default is not None else _NONE_MEANS.get(name) or presets.get(name, "None")
+    lines.append(f"  {name:<22} {shown}")
   return "\n".join(lines)
 
 
@@ -32,8 +41,8 @@ def build_parser() -> argparse.ArgumentParser:
   parser = argparse.ArgumentParser(
       prog="python -m train", formatter_class=argparse.RawDescriptionHelpFormatter,
       description="Train SAC or DDPG with the residual sensor-fusion encoder on a brax env.",
-      epilog=("config keys for --set KEY=VALUE (defaults; '(backend preset)' = chosen from the backend, see "
-              "rsdrl/configs.py):\n" + _config_table() +
+      epilog=("config keys for --set KEY=VALUE and their defaults ('gpu A / cpu B': chosen from the backend, "
+              "see rsdrl/configs.py):\n" + _config_table() +
               "\n\nenv keys: --set env.KEY=VALUE is passed to envs.load(ENV, config_overrides={KEY: VALUE}),"
               " e.g. --set env.image_height=32.\nENV may also be MODULE:NAME for a module with load() and "
               "wrap_for_training() like envs (e.g. tests.probe_env:Probe)."))
