@@ -6,7 +6,10 @@ STAMP := $(VENV)/.installed-stamp
 PYTHON ?= python3
 
 ALGO ?= sac
-OBS ?= fusion
+# The paper's fusion agent where a GPU is present; the tracking sensor alone on a CPU, where
+# conv updates are slow (OBS=fusion still works there).
+HAS_GPU := $(shell nvidia-smi -L >/dev/null 2>&1 && echo 1)
+OBS ?= $(if $(HAS_GPU),fusion,sensor)
 ENV ?= CarTrack
 SEED ?= 0
 STEPS ?=
@@ -15,7 +18,7 @@ RUN ?=
 RESUME ?= 0
 OVERRIDES ?=
 # Extra pip extras, e.g. EXTRAS=cuda on a GPU machine.
-EXTRAS ?=
+EXTRAS ?= $(if $(HAS_GPU),cuda)
 
 .PHONY: help install train test test-fast eval bench-env bench-train frames clean
 

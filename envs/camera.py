@@ -85,7 +85,11 @@ class RayCamera:
         self._geomgroup = tuple(int(g in groups) for g in range(6))
         self._ground_with_mjx_ray = ground_with_mjx_ray
         self._cast_geoms = int(np.sum(np.isin(np.asarray(mjx_model.geom_group), groups)))
-        self._rgba = jnp.asarray(np.asarray(mjx_model.geom_rgba))
+        # A geom's colour is its material's where it has one (MuJoCo's own rule).
+        matid = np.asarray(mjx_model.geom_matid)
+        rgba = np.where((matid >= 0)[:, None], np.asarray(mjx_model.mat_rgba)[np.maximum(matid, 0)],
+                        np.asarray(mjx_model.geom_rgba))
+        self._rgba = jnp.asarray(rgba)
         self._noise = noise
 
     def depth_and_geom(self, data: mjx.Data, origin: jax.Array, rotation: jax.Array):

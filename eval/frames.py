@@ -37,7 +37,7 @@ def main(argv=None):
     parser.add_argument("--out", default="docs/frames")
     parser.add_argument("--size", type=int, default=64)
     parser.add_argument("--env", default="CarTrackObstacles")
-    parser.add_argument("--steps", type=int, nargs="+", default=[0, 60, 120])
+    parser.add_argument("--steps", type=int, nargs="+", default=[0, 150])
     parser.add_argument("--routes", type=int, default=3)
     args = parser.parse_args(argv)
     import matplotlib
@@ -52,19 +52,27 @@ def main(argv=None):
     rows = []
     for route in range(args.routes):
         state = reset(jax.random.PRNGKey(route), jnp.int32(route))
-        row = []
+        row, seen_obstacle = [], False
         for t in range(max(args.steps) + 1):
-            if t in args.steps:
+            # Also keep the first frame with an obstacle 6-15 m ahead, if the route has one.
+            near = False
+            if env.config.num_obstacles and not seen_obstacle:
+                gap = np.linalg.norm(np.asarray(state.info["obstacles"]) - np.asarray(state.pipeline_state.qpos[:2]), axis=-1)
+                near = bool(np.any((gap > 6.0) & (gap < 15.0)))
+            if t in args.steps or near:
+                seen_obstacle |= near
                 img = np.asarray(state.obs["image"])
                 depth = np.repeat(img[..., 3:4], 3, axis=-1)
                 row.append(np.concatenate([img[..., :3], depth], axis=1))
             state = step(state, lane_keeping_action(state.obs["sensor"]))
+        row += [np.zeros_like(row[0])] * (len(args.steps) + 1 - len(row))
         rows.append(np.concatenate(row, axis=1))
     sheet = upscale(np.concatenate(rows, axis=0), 4)
     path = os.path.join(args.out, f"camera_{args.size}px.png")
     plt.imsave(path, sheet)
     print(f"wrote {path} ({sheet.shape[1]}x{sheet.shape[0]}): rows = routes, "
-          f"columns = (RGB, depth) at steps {args.steps}")
+          f"columns = (RGB, depth) at steps {args.steps}, plus the first frame with an obstacle "
+          "6-15 m ahead (in step order)")
 
 
 if __name__ == "__main__":
