@@ -73,6 +73,12 @@ def _parse(key: str, text: str, default: Any) -> Any:
     raise ValueError(f"bad value {text!r} for env config key {key!r} (expected {type(default).__name__})")
 
 
+def held_out_overrides() -> dict[str, Any]:
+    """Config overrides of the evaluation variant of any env: the held-out layouts (disjoint
+    from training) in the fixed default weather."""
+    return {"layouts": "eval", "randomize_weather": False}
+
+
 def load(name: str = "CarTrack", config: Config | None = None,
          config_overrides: Mapping[str, Any] | None = None) -> CarTrack:
     """Builds the named env. Bad names or values raise before anything is compiled."""
@@ -84,4 +90,4 @@ for _name in _REGISTRY:
         f"rsdrl_{_name}", lambda _n=_name, **kw: load(_n, config_overrides=kw))
 
 __all__ = ["AutoReset", "CarTrack", "Config", "EPISODE_METRICS", "OBS_MODES", "SENSOR_SIZE",
-           "default_config", "load", "make_config", "names", "wrap_for_training"]
+           "default_config", "held_out_overrides", "load", "make_config", "names", "wrap_for_training"]

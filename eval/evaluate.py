@@ -30,7 +30,7 @@ NUM_ROUTES = 25
 def eval_env(name: str = "CarTrack", obs: str = "sensor", overrides: dict | None = None):
     """The env of the held-out routes: evaluation layouts, fixed weather."""
     overrides = dict(overrides or {})
-    overrides.update(obs=obs, layouts="eval", randomize_weather=False)
+    overrides.update(obs=obs, **envs.held_out_overrides())
     return envs.load(name, config_overrides=overrides)
 
 

@@ -114,8 +114,10 @@ def _episode_stats(metrics: dict, done: jax.Array):
   return {k: (v * done).sum() for k, v in metrics.items()}, done.sum()
 
 
-def make_train(config: Config, env) -> Trainer:
-  """``env``: a brax Env already wrapped for training (auto-reset, time limit inside)."""
+def make_train(config: Config, env, eval_env=None) -> Trainer:
+  """``env``: a brax Env already wrapped for training (auto-reset, time limit inside).
+  ``eval_env``: the env of the periodic evaluation (e.g. held-out layouts); ``env`` if None."""
+  eval_env = env if eval_env is None else eval_env
   agent = agents.get(config.algo)
   n = config.num_envs
   reset_batch = lambda key: jax.vmap(env.reset)(jax.random.split(key, n))  # noqa: E731
@@ -198,12 +200,12 @@ def make_train(config: Config, env) -> Trainer:
 
     def one_seed(agent_state, key):
       k_reset, k_act = jax.random.split(key)
-      env_state = jax.vmap(env.reset)(jax.random.split(k_reset, m))
+      env_state = jax.vmap(eval_env.reset)(jax.random.split(k_reset, m))
 
       def body(carry, _):
         env_state, finished, sums = carry
         action = agent.act(agent_state, env_state.obs, k_act, deterministic=True)
-        env_state = jax.vmap(env.step)(env_state, action)
+        env_state = jax.vmap(eval_env.step)(env_state, action)
         first = env_state.done * (1.0 - finished)
         sums = {k: sums[k] + env_state.metrics[k] * first for k in sums}
         return (env_state, jnp.maximum(finished, env_state.done), sums), None
@@ -347,8 +349,9 @@ def _scalar(v) -> float:
 
 
 def run(config: Config, env, run_dir: str | os.PathLike, resume: bool = False, log: Callable = print,
-        log_debug: Callable = lambda msg: None) -> dict:
-  """Trains ``config`` on ``env`` (training-wrapped) into ``run_dir``; returns the final metrics."""
+        log_debug: Callable = lambda msg: None, eval_env=None) -> dict:
+  """Trains ``config`` on ``env`` (training-wrapped) into ``run_dir``; returns the final metrics.
+  The periodic ``eval/*`` metrics come from ``eval_env`` (default: ``env``)."""
   run_dir = Path(run_dir)
   meta = read_checkpoint_meta(run_dir) if resume else None
   if resume:
@@ -358,7 +361,7 @@ def run(config: Config, env, run_dir: str | os.PathLike, resume: bool = False, l
   elif run_dir.exists() and any(run_dir.iterdir()):
     raise RunError(f"run folder {run_dir} exists and is not empty; pass --resume to continue it or choose "
                    "another --run")
-  trainer = make_train(config, env)
+  trainer = make_train(config, env, eval_env)
   sizes = trainer.sizes
   run_dir.mkdir(parents=True, exist_ok=True)
   (run_dir / "config.json").write_text(json.dumps(config.to_dict(), indent=2))

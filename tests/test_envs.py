@@ -395,3 +395,13 @@ def test_closed_form_ground_matches_mjx_ray_and_road_map_matches_search():
     np.testing.assert_allclose(np.asarray(lat_map)[near], np.asarray(lat_search)[near], atol=0.02)
     agree = (np.asarray(dash_map) > 0) == (np.asarray(track_lib.dash_phase(track, arc)) > 0)
     assert agree.mean() > 0.97  # differs only within a cell of a dash's ends
+
+
+def test_training_cli_evaluates_on_held_out_layouts():
+    from train.cli import load_env
+
+    held_out = load_env("CarTrack", "sensor", {"num_obstacles": 2}, held_out=True).unwrapped.config
+    assert held_out.layouts == "eval" and not held_out.randomize_weather
+    assert held_out.num_obstacles == 2  # the run's own env settings are kept
+    assert load_env("CarTrack", "sensor", {}).unwrapped.config.layouts == "train"
+    assert load_env("tests.probe_env:Probe", "sensor", {}, held_out=True) is None  # no such variant

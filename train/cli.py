@@ -62,9 +62,10 @@ def build_parser() -> argparse.ArgumentParser:
   return parser
 
 
-def load_env(name: str, obs: str, overrides: dict):
+def load_env(name: str, obs: str, overrides: dict, held_out: bool = False):
   """Loads ``name`` (from ``envs``, or ``module:Name``) with ``obs`` and the env overrides,
-  wrapped for training. Raises ValueError with the env's message on a bad name or key."""
+  wrapped for training. Raises ValueError with the env's message on a bad name or key.
+  ``held_out``: the evaluation variant (held-out layouts, fixed weather) where the env has one."""
   if ":" in name:
     module_name, env_name = name.split(":", 1)
   else:
@@ -75,7 +76,12 @@ def load_env(name: str, obs: str, overrides: dict):
     raise ValueError(f"cannot import env module {module_name!r}: {e}") from None
   if "obs" in overrides and overrides["obs"] != obs:
     raise ValueError(f"env.obs={overrides['obs']!r} contradicts --obs {obs}; use --obs only")
-  env = module.load(env_name, config_overrides={**overrides, "obs": obs})
+  overrides = {**overrides, "obs": obs}
+  if held_out:
+    if not hasattr(module, "held_out_overrides"):
+      return None
+    overrides.update(module.held_out_overrides())
+  env = module.load(env_name, config_overrides=overrides)
   return module.wrap_for_training(env)
 
 
@@ -121,6 +127,7 @@ def main(argv=None) -> int:
   config, run_dir = make_config(args, parser)
   try:
     env = load_env(config.env, config.obs, dict(config.env_overrides))
+    eval_env = load_env(config.env, config.obs, dict(config.env_overrides), held_out=True)
   except ValueError as e:
     parser.error(f"env: {e}")
   from rsdrl.train import RunError, run
@@ -128,7 +135,7 @@ def main(argv=None) -> int:
   print(f"run {run_dir}: {config.algo} / {config.obs} on {config.env}, {config.total_steps:,} steps, "
         f"{config.num_envs} envs x {config.num_seeds} seed(s)", flush=True)
   try:
-    result = run(config, env, run_dir, resume=args.resume)
+    result = run(config, env, run_dir, resume=args.resume, eval_env=eval_env)
   except (RunError, MemoryError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 1
