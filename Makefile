@@ -47,9 +47,9 @@ test-fast: $(STAMP)  ## the test suite without the slow cases
 	$(PY) -m pytest -n 2 -q -m "not slow" tests
 
 eval: $(STAMP)  ## evaluate a run on the held-out routes: RUN=runs/...
-	$(PY) -m eval --run $(RUN)
+	$(PY) -m eval $(if $(RUN),--run $(RUN),$(error make eval needs RUN=<run folder>, e.g. RUN=runs/cpu-sac-sensor))
 
-bench-env: $(STAMP)  ## env steps/s (physics, sensor, fusion) at several batch sizes -> docs/results/bench_env_<device>.json
+bench-env: $(STAMP)  ## env steps/s (physics, sensor, fusion) at several batch sizes -> docs/results/bench_env_<backend>.json
 	$(PY) -m eval.bench_env
 
 frames: $(STAMP)  ## write camera frames to docs/frames/*.png

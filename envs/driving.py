@@ -335,6 +335,7 @@ class CarTrack(Env):
         finite = jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
         collision = collision | ~finite
         crash = lane_departure | collision
+        goal = goal & ~crash  # leaving the lane on the last metre is a crash, not a goal
         terminated = crash | goal
         reward = shaped_reward(speed, heading_error, lateral)
         reward = jnp.where(crash, cfg.crash_reward, jnp.where(goal, cfg.goal_reward, reward))

@@ -101,6 +101,15 @@ def test_goal_gives_bonus_and_terminates(sensor_env):
     assert float(out.metrics["route_completion"]) == 1.0
 
 
+def test_leaving_the_lane_at_the_goal_is_a_crash_not_a_goal(sensor_env):
+    env, reset, step = sensor_env
+    state = _on_route(reset(jax.random.PRNGKey(2)), lateral=2.6)
+    state = state.replace(info={**state.info, "route_length": jnp.float32(0.05)})
+    out = step(state, jnp.array([1.0, 0.0]))
+    assert float(out.done) == 1.0 and float(out.reward) == env.config.crash_reward
+    assert float(out.metrics["goal_reached"]) == 0.0 and float(out.metrics["lane_departure"]) == 1.0
+
+
 def test_time_limit_is_truncation_not_termination(sensor_env):
     env, reset, step = sensor_env
     state = _on_route(reset(jax.random.PRNGKey(4)))
