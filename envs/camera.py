@@ -94,7 +94,9 @@ class RayCamera:
 
     def depth_and_geom(self, data: mjx.Data, origin: jax.Array, rotation: jax.Array):
         """Ray casts: distance (-1 for no hit) and geom id (-1 for none) for every pixel."""
-        world_dirs = self._dirs @ rotation.T
+        return self._cast(data, origin, self._dirs @ rotation.T)
+
+    def _cast(self, data: mjx.Data, origin: jax.Array, world_dirs: jax.Array):
         if self._cast_geoms:
             cast = lambda v: mjx.ray(self._model, data, origin, v, geomgroup=self._geomgroup)
             dist, geom = jax.vmap(cast)(world_dirs)
@@ -118,8 +120,8 @@ class RayCamera:
         offset [m] and the centre line's dash phase (> 0 on a dash) of ground points.
         """
         spec = self.spec
-        dist, geom = self.depth_and_geom(data, origin, rotation)
         world_dirs = self._dirs @ rotation.T
+        dist, geom = self._cast(data, origin, world_dirs)
         hit = dist >= 0
         depth = jnp.where(hit, jnp.minimum(dist, spec.max_depth), spec.max_depth)
 
