@@ -34,8 +34,8 @@ class AutoReset(Wrapper):
         env = self.env.unwrapped
         after = env.advance(state, action)
         fresh = env.initial_state(after.info["rng"])
-        done = after.done > 0
-        pick = lambda new, old: jnp.where(jnp.reshape(done, (1,) * 0), new, old)
+        done = after.done > 0  # a scalar per env: this wrapper runs inside vmap
+        pick = lambda new, old: jnp.where(done, new, old)
         merged_pipeline = jax.tree.map(pick, fresh.pipeline_state, after.pipeline_state)
         merged_info = jax.tree.map(pick, fresh.info, after.info)
         # The ended transition's flags stay visible for the learner.

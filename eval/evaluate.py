@@ -35,8 +35,7 @@ def eval_env(name: str = "CarTrack", obs: str = "sensor", overrides: dict | None
 
 
 def route_keys(num_routes: int = NUM_ROUTES):
-    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(ROUTE_SEED), i))(jnp.arange(num_routes))
-    return keys
+    return jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(ROUTE_SEED), i))(jnp.arange(num_routes))
 
 
 def make_rollout(env, policy: Callable, num_routes: int = NUM_ROUTES, max_steps: int | None = None):

@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 
 import envs
-from envs import car
 from envs import track as track_lib
 from envs.driving import _quat_yaw, shaped_reward
 
