@@ -81,12 +81,14 @@ SECTIONS = ("updates", "memory", "loop", "brax_sac")
 
 def machine_info() -> dict:
   dev = jax.devices()[0]
-  try:
-    commit = subprocess.check_output(
-      ["git", "rev-parse", "HEAD"], text=True, stderr=subprocess.DEVNULL
-    ).strip()
-  except (OSError, subprocess.CalledProcessError):
-    commit = os.environ.get("RSDRL_COMMIT", "unknown")
+  commit = os.environ.get("RSDRL_COMMIT")
+  if not commit:
+    try:
+      commit = subprocess.check_output(
+        ["git", "rev-parse", "HEAD"], text=True, stderr=subprocess.DEVNULL
+      ).strip()
+    except (OSError, subprocess.CalledProcessError):
+      commit = "unknown"
 
   def version(name):
     try:

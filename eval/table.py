@@ -216,6 +216,10 @@ class _TimeLimit:
 
 
 def _commit() -> str:
+  """This checkout's commit (+dirty), or RSDRL_COMMIT where set (a copied tree whose git
+  metadata is stale, such as the GPU machine's)."""
+  if os.environ.get("RSDRL_COMMIT"):
+    return os.environ["RSDRL_COMMIT"]
   try:
     root = Path(__file__).resolve().parent.parent
     head = subprocess.run(
