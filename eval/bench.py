@@ -76,7 +76,7 @@ PEAKS = {
 }
 
 SENSOR_SIZE = 16
-SECTIONS = ("updates", "memory", "loop", "brax_sac")
+SECTIONS = ("updates", "memory", "loop", "brax_sac", "time_to_agent")
 
 
 def machine_info() -> dict:
@@ -556,6 +556,41 @@ def bench_side_by_side(args) -> dict:
   }
 
 
+def bench_time_to_agent(args) -> dict:
+  """From nothing to a driving agent: ``make train PROTOCOL=<tta_protocol>`` with the learner
+  variant ``tta_variant`` (plus ``--tta-set`` keys), then the held-out evaluation of its final
+  policy. The wall clock counts everything from building the trainer to the last epoch,
+  compile included; the held-out rollout is timed apart."""
+  from eval import evaluate
+  from rsdrl import presets
+  from train.cli import parse_overrides
+
+  sets, env_sets = parse_overrides(args.tta_set or [], "CarTrack")
+  config = presets.protocol_base(args.tta_protocol)
+  config = config.replace(
+    algo="sac",
+    obs=args.tta_obs,
+    env_overrides=tuple(sorted({**dict(config.env_overrides), **env_sets}.items())),
+    **VARIANTS[args.tta_variant],
+    **sets,
+  )
+  record, policy = _ours(config)
+  held_out = evaluate.held_out_env(presets.resolve(config))
+  rollout = evaluate.make_rollout(held_out, lambda obs, _: policy(obs), num_routes=args.sbs_routes)
+  t0 = time.perf_counter()
+  summary = evaluate.summarize(jax.device_get(rollout(jnp.int32(0))))
+  return {
+    **record,
+    "protocol": args.tta_protocol,
+    "variant": args.tta_variant,
+    "overrides": list(args.tta_set or []),
+    "eval_s": time.perf_counter() - t0,
+    "held_out": summary,
+    "target": {"route_completion": 0.95, "goal_rate": 0.95},
+    "reached": bool(summary["route_completion"] >= 0.95 and summary["goal_rate"] >= 0.95),
+  }
+
+
 def parse_args(argv=None):
   p = argparse.ArgumentParser(
     description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -607,6 +642,12 @@ def parse_args(argv=None):
   p.add_argument("--sbs-episode-length", type=int, default=None, help="None: the env's (1000)")
   p.add_argument("--sbs-routes", type=int, default=None, help="held-out routes (25)")
   p.add_argument("--sbs-brax-first", action="store_true", help="run brax's trainer first")
+  p.add_argument("--tta-obs", default=None, choices=["fusion", "image", "sensor"])
+  p.add_argument("--tta-protocol", default="cpu-quick", help="time to agent: the protocol")
+  p.add_argument("--tta-variant", default=None, choices=sorted(VARIANTS))
+  p.add_argument(
+    "--tta-set", nargs="*", default=None, metavar="KEY=VALUE", help="time to agent: --set keys"
+  )
   p.add_argument(
     "--out", default=None, help="JSON path (default docs/results/bench_<backend>.json)"
   )
@@ -644,6 +685,8 @@ def parse_args(argv=None):
       sbs_hidden=[8],
       sbs_episode_length=20,
       sbs_routes=2,
+      tta_obs="sensor",
+      tta_variant="baseline",
     )
   else:
     defaults = dict(
@@ -678,6 +721,8 @@ def parse_args(argv=None):
       sbs_hidden=[256, 256],
       sbs_episode_length=0,
       sbs_routes=25,
+      tta_obs="fusion" if gpu else "sensor",
+      tta_variant="fast" if gpu else "baseline",
     )
   for k, v in defaults.items():
     if getattr(args, k) is None:
@@ -704,6 +749,7 @@ def main(argv=None) -> dict:
     "loop": [],
     "memory": [],
     "side_by_side": None,
+    "time_to_agent": None,
   }
   path = args.out or os.path.join("docs/results", f"bench_{info['backend']}.json")
 
@@ -762,6 +808,18 @@ def main(argv=None) -> dict:
     print(
       f"ours / brax env steps/s: {_fmt(sbs['env_sps_ratio'], '.2f')}x steady, "
       f"{sbs['env_sps_ratio_incl_compile']:.2f}x compile included"
+    )
+  if "time_to_agent" in args.sections:
+    out["time_to_agent"] = r = bench_time_to_agent(args)
+    save()
+    h = r["held_out"]
+    print(
+      f"time to agent ({r['protocol']}, {r['config']['obs']}, {r['variant']}): "
+      f"{r['wall_s']:.1f} s wall (first epoch {r['first_epoch_s']:.1f} s), "
+      f"{r['env_steps']} env steps, {r['grad_steps']} grad steps; held out: completion "
+      f"{100 * h['route_completion']:.1f}%, goal {100 * h['goal_rate']:.0f}%, "
+      f"RMSE {h['rmse_mean']:.3f} m [{card}]",
+      flush=True,
     )
   save()
   print(

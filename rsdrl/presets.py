@@ -75,8 +75,14 @@ PROTOCOLS: dict[str, dict] = {
 # A driving agent from the sensor on a 2-core CPU in under a minute, compile included
 # (docs/results/cpu_sac_sensor_quick/: 100% of the held-out routes): small heads, a higher
 # learning rate, fewer random steps. `make train PROTOCOL=cpu-quick` (OBS=sensor on a CPU).
+# It fixes the envs and the update ratio too, so it means the same run on a GPU (the time to
+# agent of `make bench`).
 PROTOCOLS["cpu-quick"] = {
   "config": {
+    "num_envs": 32,
+    "updates_per_step": 4,
+    "steps_per_epoch": 100,
+    "replay_capacity": 100_000,
     "hidden_sizes": (64, 64),
     "learning_rate": 1e-3,
     "batch_size": 128,
