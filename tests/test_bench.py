@@ -18,8 +18,17 @@ def test_bench_tiny_writes_the_schema(tmp_path):
   )
   data = json.loads(path.read_text())
   assert data == json.loads(json.dumps(out))
-  assert set(data) == {"machine", "settings", "updates", "loop", "memory", "side_by_side"}
+  assert set(data) == {
+    "machine",
+    "settings",
+    "updates",
+    "loop",
+    "memory",
+    "side_by_side",
+    "time_to_agent",
+  }
   assert data["side_by_side"] is None  # only with --brax-sac
+  assert data["time_to_agent"] is None  # only with --sections time_to_agent
   assert {"device", "backend", "commit", "versions", "host"} <= set(data["machine"])
   assert {"jax", "flax", "mujoco", "brax"} <= set(data["machine"]["versions"])
   assert data["settings"]["tiny"] is True
