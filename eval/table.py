@@ -63,7 +63,16 @@ PAPER_PROTOCOL = {
     "checkpoint_every": 0,
     "progress": False,
   },
-  "env": {**presets.PROTOCOLS["paper"]["env"], "image_height": 64, "image_width": 64},
+  # 32x32 RGB: at 64x64 one seed of an image row is about 190k conv updates (5000 episodes of
+  # about 300 steps, 64 envs, 8 updates per step), which does not fit one 10-minute GPU command
+  # at the measured learner speed (docs/perf_notes.md); 32x32 is about 4x fewer conv FLOPs and
+  # bytes. Sensor rows render no image, so this changes nothing for them.
+  "env": {**presets.PROTOCOLS["paper"]["env"], "image_height": 32, "image_width": 32},
+  # Learner speed options of the rows with an image (rsdrl.agent_lib.LearnerOptions): bf16
+  # convs and dense layers with float32 params, optimiser state, LayerNorm and losses (1.45x on
+  # the fusion update: docs/results/bench_gpu_h200_sac_fusion.json). Not the update order
+  # (reuse_critic_features), which would change the algorithm between rows.
+  "obs_config": {"image": {"compute_dtype": "bfloat16"}, "fusion": {"compute_dtype": "bfloat16"}},
   "eval": {"routes": 25, "max_steps": None},
 }
 
@@ -178,7 +187,7 @@ def make_config(protocol: dict, part: Part):
   _, Config, resolve = _train_api()
   fields = {f.name for f in dataclasses.fields(Config)}
   env = {**protocol["env"], **dict(part.row.env)}
-  keys = dict(protocol["config"])
+  keys = {**protocol["config"], **protocol.get("obs_config", {}).get(part.row.obs, {})}
   by_episodes = "total_episodes" in fields
   if by_episodes:
     keys["total_episodes"] = protocol["episodes"]

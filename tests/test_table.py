@@ -128,6 +128,17 @@ def test_parts_and_names():
   assert "sac-sensor-world.s0-2" in names and "sac-fusion-rgbd.s0" in names
   rows = {p.row.name for p in table.parts(table.PAPER_PROTOCOL, extra=False)}
   assert rows == set(table.PAPER_TABLE)
+  # Rows differ in algo and obs; rows with an image also compute their convs in bf16.
+  by_name = {p.name: p for p in table.parts(table.PAPER_PROTOCOL)}
+  fusion, _ = table.make_config(table.PAPER_PROTOCOL, by_name["ddpg-fusion.s1"])
+  sensor, by_episodes = table.make_config(table.PAPER_PROTOCOL, by_name["sac-sensor.s0-2"])
+  assert by_episodes and sensor.total_episodes == fusion.total_episodes == 5000
+  assert (fusion.algo, fusion.obs, fusion.seed, fusion.num_seeds) == ("ddpg", "fusion", 1, 1)
+  assert fusion.compute_dtype == "bfloat16" and sensor.compute_dtype == "float32"
+  env = dict(fusion.env_overrides)
+  assert (env["image_height"], env["image_width"], env["camera_depth"]) == (32, 32, False)
+  same = ("learning_rate", "replay_capacity", "num_envs", "updates_per_step", "batch_size")
+  assert [getattr(fusion, k) for k in same] == [getattr(sensor, k) for k in same]
 
 
 @pytest.mark.slow
