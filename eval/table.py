@@ -63,16 +63,9 @@ PAPER_PROTOCOL = {
     "checkpoint_every": 0,
     "progress": False,
   },
-  # 32x32 RGB: at 64x64 one seed of an image row is about 190k conv updates (5000 episodes of
-  # about 300 steps, 64 envs, 8 updates per step), which does not fit one 10-minute GPU command
-  # at the measured learner speed (docs/perf_notes.md); 32x32 is about 4x fewer conv FLOPs and
-  # bytes. Sensor rows render no image, so this changes nothing for them.
-  "env": {**presets.PROTOCOLS["paper"]["env"], "image_height": 32, "image_width": 32},
-  # Learner speed options of the rows with an image (rsdrl.agent_lib.LearnerOptions): bf16
-  # convs and dense layers with float32 params, optimiser state, LayerNorm and losses (1.45x on
-  # the fusion update: docs/results/bench_gpu_h200_sac_fusion.json). Not the update order
-  # (reuse_critic_features), which would change the algorithm between rows.
-  "obs_config": {"image": {"compute_dtype": "bfloat16"}, "fusion": {"compute_dtype": "bfloat16"}},
+  # The protocol's env keys (32x32 RGB, the route sensor, ...) and per-obs keys live there too.
+  "env": dict(presets.PROTOCOLS["paper"]["env"]),
+  "obs_config": presets.PROTOCOLS["paper"]["obs_config"],
   "eval": {"routes": 25, "max_steps": None},
 }
 

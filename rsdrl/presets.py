@@ -65,8 +65,22 @@ PROTOCOLS: dict[str, dict] = {
     "env": {
       "sensor": "route",
       "camera_depth": False,
+      # 32x32: at 64x64 one seed of an image row is about 190k conv updates (5000 episodes of
+      # about 300 steps, 64 envs, 8 updates per step), more than one 10-minute GPU command at
+      # the measured learner speed (docs/perf_notes.md); 32x32 is about 4x fewer conv FLOPs
+      # and bytes. Sensor rows render no image, so this changes nothing for them.
+      "image_height": 32,
+      "image_width": 32,
       "randomize_weather": True,
       "layouts": "train",
+    },
+    # Per obs: learner speed options of the rows with an image (rsdrl.agent_lib.LearnerOptions):
+    # bf16 convs and dense layers with float32 params, optimiser state, LayerNorm and losses
+    # (1.45x on the fusion update: docs/results/bench_gpu_h200_sac_fusion.json). Not the update
+    # order (reuse_critic_features), which would make the algorithm differ between rows.
+    "obs_config": {
+      "image": {"compute_dtype": "bfloat16"},
+      "fusion": {"compute_dtype": "bfloat16"},
     },
   },
 }
@@ -94,12 +108,16 @@ PROTOCOLS["cpu-quick"] = {
 }
 
 
-def protocol_base(name: str) -> Config:
-  """The Config of a named protocol (keys it does not fix keep their defaults)."""
+def protocol_base(name: str, obs: str | None = None) -> Config:
+  """The Config of a named protocol (keys it does not fix keep their defaults); with ``obs``,
+  that observation's keys of the protocol too (``obs_config``) and ``obs`` itself."""
   if name not in PROTOCOLS:
     raise ValueError(f"unknown protocol {name!r}; valid choices: {', '.join(PROTOCOLS)}")
   p = PROTOCOLS[name]
-  return Config(**p["config"], env_overrides=tuple(sorted(p["env"].items())))
+  keys = dict(p["config"])
+  if obs is not None:
+    keys.update(p.get("obs_config", {}).get(obs, {}), obs=obs)
+  return Config(**keys, env_overrides=tuple(sorted(p["env"].items())))
 
 
 def backend_name(backend: str | None = None) -> str:

@@ -100,6 +100,27 @@ def test_env_nan_and_inf_are_refused(key, capsys, no_compile):
   assert "must be a finite number" in capsys.readouterr().err
 
 
+def test_protocol_keys_per_obs_and_explicit_values_win():
+  """--protocol paper: the same learning keys for every obs, bf16 convs only where there is an
+  image, 32x32 RGB; an explicit --set still wins."""
+  parser = cli.build_parser()
+
+  def config(*argv):
+    return cli.make_config(parser.parse_args(["--protocol", "paper", *argv]), parser)[0]
+
+  fusion, sensor = config(), config("--obs", "sensor")
+  assert fusion.obs == "fusion" and fusion.compute_dtype == "bfloat16"
+  assert sensor.obs == "sensor" and sensor.compute_dtype == "float32"
+  env = dict(fusion.env_overrides)
+  assert (env["image_height"], env["image_width"], env["camera_depth"]) == (32, 32, False)
+  for key in ("learning_rate", "init_alpha", "num_envs", "updates_per_step", "batch_size"):
+    assert getattr(fusion, key) == getattr(sensor, key), key
+  explicit = config(
+    "--obs", "image", "--set", "compute_dtype=float32", "--set", "env.image_height=64"
+  )
+  assert explicit.compute_dtype == "float32" and dict(explicit.env_overrides)["image_height"] == 64
+
+
 def test_pasted_suggestions_parse():
   """The fixes that errors suggest are accepted by the parser as printed."""
   agent, _ = cli.parse_overrides(["replay_capacity=1045429", "total_steps=1_000_000"], "CarTrack")

@@ -194,7 +194,11 @@ def make_config(args, parser) -> tuple[Config, Path]:
   """The resolved config and the run folder, from the options (and a resumed run's config)."""
   from rsdrl import checkpoint
 
-  base = Config() if args.protocol is None else presets.protocol_base(args.protocol)
+  base = (
+    Config()
+    if args.protocol is None
+    else presets.protocol_base(args.protocol, args.obs or "fusion")
+  )
   run_dir = Path(args.run) if args.run else None
   if args.resume:
     if run_dir is None:
