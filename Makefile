@@ -23,7 +23,7 @@ OVERRIDES ?=
 # Extra pip extras, e.g. EXTRAS=cuda on a GPU machine.
 EXTRAS ?= $(if $(HAS_GPU),cuda)
 
-.PHONY: help install train test test-fast format format-check eval table bench-env frames clean
+.PHONY: help install train test test-fast format format-check eval table bench-env bench bench-gpu frames clean
 
 help:  ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | sed 's/:.*## /\t/' | column -t -s $$'\t'
@@ -74,6 +74,9 @@ bench-env: $(STAMP)  ## env steps/s (physics, sensor, fusion) at several batch s
 
 bench: $(STAMP)  ## learner grad steps/s per variant and batch, full loop, memory -> docs/results/bench_<backend>.json (BENCH_ARGS="--tiny ...")
 	$(PY) -m eval.bench $(BENCH_ARGS)
+
+bench-gpu: $(STAMP)  ## the pending GPU parts of the learner / env measurements, each one JSON -> docs/results/ (TIME_LIMIT=s)
+	$(PY) -m eval.bench_plan $(if $(TIME_LIMIT),--time-limit $(TIME_LIMIT)) $(foreach p,$(PART),--part $(p))
 
 frames: $(STAMP)  ## write camera frames to docs/frames/*.png
 	$(PY) -m eval.frames

@@ -149,3 +149,29 @@ def test_bench_tiny_side_by_side_with_brax_sac(tmp_path):
   assert sbs["brax"]["kwargs"]["batch_size"] == sbs["ours"]["config"]["batch_size"]
   assert sbs["brax"]["kwargs"]["max_replay_size"] == sbs["ours"]["config"]["replay_capacity"]
   assert sbs["brax"]["kwargs"]["num_envs"] == sbs["ours"]["config"]["num_envs"]
+
+
+def test_bench_plan_runs_pending_parts_once(tmp_path, monkeypatch, capsys):
+  """`make bench-gpu`: a part whose JSON exists is skipped; a failed part stays pending; a part
+  that does not fit the time left is not started."""
+  from eval import bench_plan
+
+  tiny = ["--tiny", "--sections", "memory", "--algos", "sac", "--obs", "sensor"]
+  monkeypatch.setattr(bench_plan, "RESULTS", tmp_path / "none")
+  monkeypatch.setattr(
+    bench_plan,
+    "PARTS",
+    {
+      "ok": ("ok.json", "eval.bench", tiny, 60),
+      "bad": ("bad.json", "eval.bench", ["--obs", "lidar"], 60),
+      "big": ("big.json", "eval.bench", tiny, 10_000),
+    },
+  )
+  out = tmp_path / "out"
+  assert bench_plan.main(["--out", str(out), "--time-limit", "600"]) == 0
+  log = capsys.readouterr().out
+  assert json.loads((out / "ok.json").read_text())["memory"][0]["obs"] == "sensor"
+  assert not (out / "bad.json").exists() and "bad: exit 2" in log
+  assert "big: ~10000 s does not fit" in log and not (out / "big.json").exists()
+  bench_plan.main(["--out", str(out), "--part", "ok"])
+  assert "ok: done" in capsys.readouterr().out

@@ -1,0 +1,123 @@
+"""The GPU measurements of the learner and env issue, as parts that a short GPU command can finish.
+
+    python -m eval.bench_plan --list                    # the parts, their JSON and status
+    python -m eval.bench_plan --time-limit 540          # run pending parts that fit, in order
+    python -m eval.bench_plan --part time_to_agent      # one part
+    python -m eval.bench_plan --out $OUT                # write the JSONs under $OUT instead
+
+Each part is one `eval.bench` / `eval.bench_env` command writing one JSON under
+`docs/results/` (or `--out`). A part whose JSON exists (under `--out` or `docs/results/`) is
+done and skipped, so the set builds up over several GPU commands; a part runs only if its
+estimated time fits what is left of `--time-limit`, and is killed at that estimate x 1.5 so
+that the parts after it still run; what a killed or failed part wrote is kept as
+`<name>.partial.json`, and the part stays pending. `make bench-gpu` runs it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+RESULTS = Path(__file__).resolve().parent.parent / "docs" / "results"
+
+# name: (JSON file, module, arguments, estimated seconds on one H100 / H200, compile included)
+PARTS = {
+  "time_to_agent": (
+    "bench_gpu_time_to_agent.json",
+    "eval.bench",
+    ["--sections", "time_to_agent"],
+    150,
+  ),
+  "env_obstacles": (
+    "bench_env_gpu_obstacles.json",
+    "eval.bench_env",
+    ["--batch", "16384", "--steps", "50"]
+    + ["--cases", "physics", "fusion", "fusion_obstacles", "fusion_obstacles_mjx_ray"],
+    90,
+  ),
+  "updates": (
+    "bench_gpu_sac.json",
+    "eval.bench",
+    ["--algos", "sac", "--obs", "fusion", "--batch", "512"]
+    + ["--variants", "baseline", "bf16", "reuse", "fast", "fast_concat"]
+    + ["--sweep-variants", "baseline", "fast", "--sweep-batch", "256", "1024", "2048"]
+    + ["--loop-variants", "baseline", "fast", "--loop-epochs", "2"],
+    420,
+  ),
+  "updates_32px": (
+    "bench_gpu_sac_32px.json",
+    "eval.bench",
+    ["--sections", "updates", "--algos", "sac", "ddpg", "--obs", "fusion", "image"]
+    + ["--image-size", "32", "--batch", "256", "--variants", "baseline", "bf16", "fast"]
+    + ["--sweep-batch"],
+    300,
+  ),
+  "brax_sac": (
+    "bench_gpu_brax_sac.json",
+    "eval.bench",
+    ["--sections", "brax_sac"],
+    420,
+  ),
+}
+
+
+def done(name: str, out: Path) -> Path | None:
+  file = PARTS[name][0]
+  for folder in (out, RESULTS):
+    if (folder / file).is_file():
+      return folder / file
+  return None
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser(
+    prog="python -m eval.bench_plan",
+    description=__doc__,
+    formatter_class=argparse.RawDescriptionHelpFormatter,
+  )
+  p.add_argument("--part", action="append", choices=sorted(PARTS), help="only these parts")
+  p.add_argument("--time-limit", type=float, default=None, help="seconds for this command")
+  p.add_argument("--out", default=str(RESULTS), help="folder of the JSONs (default docs/results)")
+  p.add_argument("--list", action="store_true", help="list the parts and stop")
+  p.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
+  args = p.parse_args(argv)
+  out = Path(args.out)
+  todo = args.part or list(PARTS)
+  if args.list:
+    for name in PARTS:
+      path = done(name, out)
+      print(f"{name:16s} {PARTS[name][0]:34s} ~{PARTS[name][3]:4d} s  {path or 'pending'}")
+    return 0
+  start = time.perf_counter()
+  for name in todo:
+    file, module, extra, estimate = PARTS[name]
+    if done(name, out):
+      print(f"{name}: done ({done(name, out)})", flush=True)
+      continue
+    left = None if args.time_limit is None else args.time_limit - (time.perf_counter() - start)
+    if left is not None and left < estimate:
+      print(f"{name}: ~{estimate} s does not fit the {left:.0f} s left; skipped", flush=True)
+      continue
+    cmd = [sys.executable, "-m", module, *extra, "--out", str(out / file)]
+    print("$ " + " ".join(cmd), flush=True)
+    if args.dry_run:
+      continue
+    limit = 1.5 * estimate if left is None else min(1.5 * estimate, left)
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+      rc = subprocess.run(cmd, timeout=limit, env=os.environ).returncode
+    except subprocess.TimeoutExpired:
+      rc = "timeout"
+    if rc != 0 and (out / file).is_file():
+      # The bench saves after every case: keep what it measured, but not as a finished part.
+      (out / file).rename(out / file.replace(".json", ".partial.json"))
+    print(f"{name}: exit {rc} after {time.perf_counter() - start:.0f} s in all", flush=True)
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
