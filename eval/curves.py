@@ -1,7 +1,10 @@
 """Learning curves from runs' metrics.jsonl: route completion and episode return vs env steps.
 
 python -m eval.curves --run runs/A --run runs/B --out docs/results/learning_curves.png
-python -m eval.curves --metrics docs/results/gpu_sac_fusion/metrics.jsonl --label "SAC fusion (H100)" ...
+python -m eval.curves --metrics docs/results/gpu_h200_sac_fusion/metrics.jsonl --label "SAC fusion" ...
+python -m eval.curves --diagnostics --run runs/A ...   # SAC's temperature, entropy, Q, losses
+
+A run folder's label is its name; `--metrics` files take their labels from `--label`, in order.
 
 `plot_episode_curves` draws the paper's figure (smoothed return per episode against episodes,
 one line per configuration with a band over seeds) for `eval.table`.
@@ -89,3 +92,80 @@ def plot_episode_curves(series: dict, out: Path, budget: int, points: int = 200)
   Path(out).parent.mkdir(parents=True, exist_ok=True)
   fig.savefig(out, dpi=110)
   plt.close(fig)
+
+
+CURVE_KEYS = ("train/route_completion", "train/episode_return")
+# What a drift late in training shows in: the held-out and training error, the temperature and
+# the policy entropy, the Q scale and the critic loss.
+DIAGNOSTIC_KEYS = (
+  "eval/lateral_rmse",
+  "train/lateral_rmse",
+  "train/alpha",
+  "train/entropy",
+  "train/q_mean",
+  "loss/critic",
+)
+
+
+def plot_metric_panels(series: dict, keys, out: Path) -> None:
+  """One panel per key (a metric of metrics.jsonl) against env steps, one line per label.
+
+  series: label -> rows of a metrics.jsonl; rows without a key are skipped in its panel (the
+  periodic evaluations are logged every few epochs only)."""
+  import matplotlib
+
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+
+  cols = min(len(keys), 3)
+  rows_n = -(-len(keys) // cols)
+  fig, axes = plt.subplots(rows_n, cols, figsize=(4.6 * cols, 3.2 * rows_n), squeeze=False)
+  for ax, key in zip(axes.flat, keys):
+    for i, (label, rows) in enumerate(series.items()):
+      pts = [(r["env_steps"], r[key]) for r in rows if isinstance(r.get(key), (int, float))]
+      if pts:
+        x, y = np.asarray(pts, np.float64).T
+        ax.plot(x / 1e6, y, color=f"C{i}", label=label, marker="o" if len(pts) < 30 else None)
+    ax.set_title(key, fontsize=9)
+    ax.set_xlabel("env steps [M]", fontsize=8)
+    ax.grid(alpha=0.3)
+  for ax in list(axes.flat)[len(keys) :]:
+    ax.axis("off")
+  axes.flat[0].legend(fontsize=7)
+  fig.tight_layout()
+  Path(out).parent.mkdir(parents=True, exist_ok=True)
+  fig.savefig(out, dpi=100)
+  plt.close(fig)
+
+
+def main(argv=None) -> int:
+  import argparse
+
+  p = argparse.ArgumentParser(prog="python -m eval.curves", description=__doc__)
+  p.add_argument("--run", action="append", default=[], help="run folder (repeatable)")
+  p.add_argument("--metrics", action="append", default=[], help="a metrics.jsonl (repeatable)")
+  p.add_argument("--label", action="append", default=[], help="label of each --metrics, in order")
+  p.add_argument("--diagnostics", action="store_true", help="the SAC diagnostic panels")
+  p.add_argument("--keys", nargs="+", default=None, help="metrics to plot (default: see --help)")
+  p.add_argument("--out", default="docs/results/learning_curves.png")
+  args = p.parse_args(argv)
+  if len(args.label) > len(args.metrics):
+    p.error(f"{len(args.label)} --label for {len(args.metrics)} --metrics")
+  paths = [(Path(r).name, Path(r) / "metrics.jsonl") for r in args.run]
+  paths += [
+    (args.label[i] if i < len(args.label) else Path(m).parent.name, Path(m))
+    for i, m in enumerate(args.metrics)
+  ]
+  if not paths:
+    p.error("give at least one --run or --metrics")
+  missing = [str(path) for _, path in paths if not path.is_file()]
+  if missing:
+    p.error(f"no metrics file: {', '.join(missing)}")
+  keys = args.keys or (DIAGNOSTIC_KEYS if args.diagnostics else CURVE_KEYS)
+  plot_metric_panels({label: read_metrics(path) for label, path in paths}, keys, args.out)
+  print(f"wrote {args.out}")
+  return 0
+
+
+if __name__ == "__main__":
+  raise SystemExit(main())

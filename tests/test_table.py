@@ -195,3 +195,26 @@ def test_time_limit_sends_sigterm():
   finally:
     signal.signal(signal.SIGTERM, old)
   assert got == [signal.SIGTERM]
+
+
+def test_curves_cli_plots_panels_and_refuses_bad_input(tmp_path, capsys):
+  from eval import curves
+
+  run = tmp_path / "run-a"
+  run.mkdir()
+  rows = [
+    {"env_steps": 100 * i, "train/alpha": 1.0 / (i + 1), "loss/critic": float(i)} for i in range(3)
+  ]
+  rows[1]["eval/lateral_rmse"] = 0.1  # evaluations are logged every few epochs only
+  (run / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in rows) + "\n")
+  out = tmp_path / "diag.png"
+  assert curves.main(["--diagnostics", "--run", str(run), "--out", str(out)]) == 0
+  assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+  for argv, message in [
+    (["--metrics", str(tmp_path / "nope.jsonl")], "no metrics file"),
+    (["--label", "a", "--label", "b", "--metrics", str(run / "metrics.jsonl")], "2 --label"),
+    ([], "give at least one"),
+  ]:
+    with pytest.raises(SystemExit):
+      curves.main(argv + ["--out", str(out)])
+    assert message in capsys.readouterr().err
