@@ -23,7 +23,7 @@ OVERRIDES ?=
 # Extra pip extras, e.g. EXTRAS=cuda on a GPU machine.
 EXTRAS ?= $(if $(HAS_GPU),cuda)
 
-.PHONY: help install train test test-fast format format-check eval table bench-env bench bench-gpu frames clean
+.PHONY: help install train test test-fast format format-check eval table bench-env bench bench-gpu bench-plots frames clean
 
 help:  ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | sed 's/:.*## /\t/' | column -t -s $$'\t'
@@ -77,6 +77,9 @@ bench: $(STAMP)  ## learner grad steps/s per variant and batch, full loop, memor
 
 bench-gpu: $(STAMP)  ## the pending GPU parts of the learner / env measurements, each one JSON -> docs/results/ (TIME_LIMIT=s)
 	$(PY) -m eval.bench_plan $(if $(TIME_LIMIT),--time-limit $(TIME_LIMIT)) $(foreach p,$(PART),--part $(p))
+
+bench-plots: $(STAMP)  ## throughput against envs and batch size, from the committed bench JSONs -> docs/results/bench_*_scaling.png
+	$(PY) -m eval.bench_plots
 
 frames: $(STAMP)  ## write camera frames to docs/frames/*.png
 	$(PY) -m eval.frames

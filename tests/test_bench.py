@@ -175,3 +175,41 @@ def test_bench_plan_runs_pending_parts_once(tmp_path, monkeypatch, capsys):
   assert "big: ~10000 s does not fit" in log and not (out / "big.json").exists()
   bench_plan.main(["--out", str(out), "--part", "ok"])
   assert "ok: done" in capsys.readouterr().out
+
+
+def test_bench_plots_from_json(tmp_path, capsys):
+  from eval import bench_plots
+
+  env = tmp_path / "bench_env_x.json"
+  env.write_text(
+    json.dumps(
+      {
+        "machine": {"device": "cpu"},
+        "results": [
+          {"case": c, "batch": b, "env_steps_per_s": 1e3 * b}
+          for c in ("physics", "fusion")
+          for b in (16, 64)
+        ],
+      }
+    )
+  )
+  learner = tmp_path / "bench_x.json"
+  learner.write_text(
+    json.dumps(
+      {
+        "machine": {"device": "cpu"},
+        "updates": [
+          {"algo": "sac", "obs": "sensor", "variant": "baseline", "batch": b, "ms_per_update": 1.0}
+          for b in (64, 256)
+        ],
+      }
+    )
+  )
+  assert bench_plots.env_series([env])["fusion [cpu, bench_env_x]"] == [(16, 16e3), (64, 64e3)]
+  args = ["--env", str(env), "--learner", str(learner), "--out-dir", str(tmp_path)]
+  assert bench_plots.main(args) == 0
+  for name in ("bench_env_scaling.png", "bench_learner_scaling.png"):
+    assert (tmp_path / name).read_bytes()[:4] == b"\x89PNG"
+  with pytest.raises(SystemExit):
+    bench_plots.main(["--env", str(tmp_path / "none.json"), "--learner"])
+  assert "no such file" in capsys.readouterr().err
