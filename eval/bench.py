@@ -556,6 +556,21 @@ def bench_side_by_side(args) -> dict:
   }
 
 
+def time_to_agent_config(args) -> Config:
+  """The time-to-agent run's config: the protocol (for its obs), then the learner variant,
+  then ``--tta-set``; later keys win."""
+  from rsdrl import presets
+  from train.cli import parse_overrides
+
+  sets, env_sets = parse_overrides(args.tta_set or [], "CarTrack")
+  obs = sets.pop("obs", args.tta_obs)
+  config = presets.protocol_base(args.tta_protocol, obs)
+  return config.replace(
+    **{"algo": "sac", **VARIANTS[args.tta_variant], **sets},
+    env_overrides=tuple(sorted({**dict(config.env_overrides), **env_sets}.items())),
+  )
+
+
 def bench_time_to_agent(args) -> dict:
   """From nothing to a driving agent: ``make train PROTOCOL=<tta_protocol>`` with the learner
   variant ``tta_variant`` (plus ``--tta-set`` keys), then the held-out evaluation of its final
@@ -563,17 +578,8 @@ def bench_time_to_agent(args) -> dict:
   compile included; the held-out rollout is timed apart."""
   from eval import evaluate
   from rsdrl import presets
-  from train.cli import parse_overrides
 
-  sets, env_sets = parse_overrides(args.tta_set or [], "CarTrack")
-  config = presets.protocol_base(args.tta_protocol)
-  config = config.replace(
-    algo="sac",
-    obs=args.tta_obs,
-    env_overrides=tuple(sorted({**dict(config.env_overrides), **env_sets}.items())),
-    **VARIANTS[args.tta_variant],
-    **sets,
-  )
+  config = time_to_agent_config(args)
   record, policy = _ours(config)
   held_out = evaluate.held_out_env(presets.resolve(config))
   rollout = evaluate.make_rollout(held_out, lambda obs, _: policy(obs), num_routes=args.sbs_routes)
@@ -643,7 +649,12 @@ def parse_args(argv=None):
   p.add_argument("--sbs-routes", type=int, default=None, help="held-out routes (25)")
   p.add_argument("--sbs-brax-first", action="store_true", help="run brax's trainer first")
   p.add_argument("--tta-obs", default=None, choices=["fusion", "image", "sensor"])
-  p.add_argument("--tta-protocol", default="cpu-quick", help="time to agent: the protocol")
+  p.add_argument(
+    "--tta-protocol",
+    default="cpu-quick",
+    choices=["cpu-quick", "paper"],
+    help="time to agent: the protocol (rsdrl/presets.py)",
+  )
   p.add_argument("--tta-variant", default=None, choices=sorted(VARIANTS))
   p.add_argument(
     "--tta-set", nargs="*", default=None, metavar="KEY=VALUE", help="time to agent: --set keys"

@@ -9,8 +9,10 @@ Each part is one `eval.bench` / `eval.bench_env` command writing one JSON under
 `docs/results/` (or `--out`). A part whose JSON exists (under `--out` or `docs/results/`) is
 done and skipped, so the set builds up over several GPU commands; a part runs only if its
 estimated time fits what is left of `--time-limit`, and is killed at that estimate x 1.5 so
-that the parts after it still run; what a killed or failed part wrote is kept as
-`<name>.partial.json`, and the part stays pending. `make bench-gpu` runs it.
+that the parts after it still run. A part writes `<name>.partial.json`, which becomes the
+part's JSON only when the part exits 0: a failed or killed part (even one killed from outside,
+with the whole command) stays pending, what it measured kept in the partial file. Exit status
+1 when a part failed. `make bench-gpu` runs it.
 """
 
 from __future__ import annotations
@@ -93,6 +95,7 @@ def main(argv=None) -> int:
       print(f"{name:16s} {PARTS[name][0]:34s} ~{PARTS[name][3]:4d} s  {path or 'pending'}")
     return 0
   start = time.perf_counter()
+  failed = []
   for name in todo:
     file, module, extra, estimate = PARTS[name]
     if done(name, out):
@@ -102,7 +105,11 @@ def main(argv=None) -> int:
     if left is not None and left < estimate:
       print(f"{name}: ~{estimate} s does not fit the {left:.0f} s left; skipped", flush=True)
       continue
-    cmd = [sys.executable, "-m", module, *extra, "--out", str(out / file)]
+    # The child writes `<name>.partial.json` (benches save after every case); it becomes the
+    # part's JSON only when the child exits 0, so a command killed from outside leaves the part
+    # pending.
+    partial = out / file.replace(".json", ".partial.json")
+    cmd = [sys.executable, "-m", module, *extra, "--out", str(partial)]
     print("$ " + " ".join(cmd), flush=True)
     if args.dry_run:
       continue
@@ -112,11 +119,14 @@ def main(argv=None) -> int:
       rc = subprocess.run(cmd, timeout=limit, env=os.environ).returncode
     except subprocess.TimeoutExpired:
       rc = "timeout"
-    if rc != 0 and (out / file).is_file():
-      # The bench saves after every case: keep what it measured, but not as a finished part.
-      (out / file).rename(out / file.replace(".json", ".partial.json"))
+    if rc == 0 and partial.is_file():
+      partial.rename(out / file)
+    else:
+      failed.append(name)
     print(f"{name}: exit {rc} after {time.perf_counter() - start:.0f} s in all", flush=True)
-  return 0
+  if failed:
+    print(f"failed or killed (what they wrote is *.partial.json): {', '.join(failed)}")
+  return 1 if failed else 0
 
 
 if __name__ == "__main__":

@@ -106,11 +106,16 @@ def main(argv=None) -> int:
   p.add_argument("--learner", nargs="*", default=None, help="eval.bench JSONs")
   p.add_argument("--out-dir", default=str(RESULTS))
   args = p.parse_args(argv)
-  env = args.env if args.env is not None else sorted(RESULTS.glob("bench_env_*.json"))
+  finished = [
+    q for q in sorted(RESULTS.glob("bench_*.json")) if not q.name.endswith(".partial.json")
+  ]
+  env = (
+    args.env if args.env is not None else [q for q in finished if q.name.startswith("bench_env_")]
+  )
   learner = (
     args.learner
     if args.learner is not None
-    else [q for q in sorted(RESULTS.glob("bench_*.json")) if not q.name.startswith("bench_env_")]
+    else [q for q in finished if not q.name.startswith("bench_env_")]
   )
   missing = [str(q) for q in [*env, *learner] if not Path(q).is_file()]
   if missing:

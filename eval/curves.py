@@ -158,6 +158,10 @@ def main(argv=None) -> int:
   ]
   if not paths:
     p.error("give at least one --run or --metrics")
+  labels = [label for label, _ in paths]
+  twice = sorted({label for label in labels if labels.count(label) > 1})
+  if twice:
+    p.error(f"two series labelled {', '.join(twice)}: give each --metrics its own --label")
   missing = [str(path) for _, path in paths if not path.is_file()]
   if missing:
     p.error(f"no metrics file: {', '.join(missing)}")

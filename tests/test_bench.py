@@ -168,13 +168,30 @@ def test_bench_plan_runs_pending_parts_once(tmp_path, monkeypatch, capsys):
     },
   )
   out = tmp_path / "out"
-  assert bench_plan.main(["--out", str(out), "--time-limit", "600"]) == 0
+  assert bench_plan.main(["--out", str(out), "--time-limit", "600"]) == 1  # "bad" failed
   log = capsys.readouterr().out
   assert json.loads((out / "ok.json").read_text())["memory"][0]["obs"] == "sensor"
   assert not (out / "bad.json").exists() and "bad: exit 2" in log
   assert "big: ~10000 s does not fit" in log and not (out / "big.json").exists()
+  assert not list(out.glob("*.partial.json"))  # "ok" was renamed; "bad" wrote nothing
   bench_plan.main(["--out", str(out), "--part", "ok"])
   assert "ok: done" in capsys.readouterr().out
+
+
+def test_time_to_agent_config_later_keys_win():
+  """The protocol (for the obs), then the learner variant, then --tta-set."""
+  args = bench.parse_args(["--tta-variant", "fast", "--tta-obs", "fusion"])
+  config = bench.time_to_agent_config(args)
+  assert (config.obs, config.num_envs, config.learning_rate) == ("fusion", 32, 1e-3)
+  assert config.compute_dtype == "bfloat16" and config.reuse_critic_features
+  args.tta_set = ["compute_dtype=float32", "obs=image", "env.image_height=32"]
+  config = bench.time_to_agent_config(args)
+  assert (config.obs, config.compute_dtype) == ("image", "float32")
+  assert dict(config.env_overrides)["image_height"] == 32
+  args = bench.parse_args(
+    ["--tta-protocol", "paper", "--tta-variant", "baseline", "--tta-obs", "fusion"]
+  )
+  assert bench.time_to_agent_config(args).compute_dtype == "bfloat16"  # the protocol's, per obs
 
 
 def test_bench_plots_from_json(tmp_path, capsys):

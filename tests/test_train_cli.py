@@ -115,6 +115,7 @@ def test_protocol_keys_per_obs_and_explicit_values_win():
   assert (env["image_height"], env["image_width"], env["camera_depth"]) == (32, 32, False)
   for key in ("learning_rate", "init_alpha", "num_envs", "updates_per_step", "batch_size"):
     assert getattr(fusion, key) == getattr(sensor, key), key
+  assert config("--set", "obs=sensor").compute_dtype == "float32"  # --set obs picks the keys too
   explicit = config(
     "--obs", "image", "--set", "compute_dtype=float32", "--set", "env.image_height=64"
   )

@@ -190,15 +190,26 @@ def build_parser() -> argparse.ArgumentParser:
   return parser
 
 
+def _set_value(pairs, key: str):
+  """The text of the last ``--set key=...``, or None."""
+  texts = [
+    p.split("=", 1)[1].strip() for p in pairs if "=" in p and p.split("=", 1)[0].strip() == key
+  ]
+  return texts[-1] if texts else None
+
+
 def make_config(args, parser) -> tuple[Config, Path]:
   """The resolved config and the run folder, from the options (and a resumed run's config)."""
   from rsdrl import checkpoint
 
-  base = (
-    Config()
-    if args.protocol is None
-    else presets.protocol_base(args.protocol, args.obs or "fusion")
-  )
+  base = Config()
+  if args.protocol is not None:
+    # The protocol's keys for the obs being trained (--obs, or --set obs=...).
+    obs = args.obs or _set_value(args.set, "obs") or "fusion"
+    try:
+      base = presets.protocol_base(args.protocol, obs)
+    except ValueError as e:
+      parser.error(str(e))
   run_dir = Path(args.run) if args.run else None
   if args.resume:
     if run_dir is None:
