@@ -503,7 +503,7 @@ def plot_paths(rows: list[dict], done: dict[str, dict], path: Path) -> None:
       ideal, driven = np.asarray(trace["ideal"]), np.asarray(trace["path"]).reshape(-1, 2)
       ax.plot(ideal[:, 0], ideal[:, 1], color="0.6", lw=6, alpha=0.5, label="ideal route")
       ax.plot(driven[:, 0], driven[:, 1], color="C3", lw=1.2, label="driven")
-      ax.plot(*ideal[0], "go", ms=4)
+      ax.plot(*ideal[0], "go", ms=4, label="start")
       ax.set_aspect("equal", adjustable="datalim")
       end = "goal" if trace["goal_reached"] else "failed"
       ax.set_title(
