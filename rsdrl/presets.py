@@ -50,10 +50,13 @@ PROTOCOLS: dict[str, dict] = {
     "config": {
       "learning_rate": 1e-4,
       "replay_capacity": 1_000_000,
-      # Fixed alpha = 0.2, picked by a sweep on the TRAINING layouts (0.01, 0.05, 0.2, learned;
-      # docs/results/alpha_sweep_cpu.json): 0.2 had the lowest RMSE and every goal on both seeds.
+      # Fixed alpha = 1.0, picked by a sweep under this protocol on the TRAINING layouts
+      # (docs/results/alpha_sweep_paper_cpu.json: 0.2, 0.5, 1.0, learned; one seed each):
+      # 1.0 had the lowest RMSE (0.144 m against 0.204 m at 0.2), the highest return and the
+      # smallest critic loss; at 0.2 the policy entropy collapsed to -3. (An earlier sweep in the
+      # cpu-quick regime, lr 1e-3 and 60k steps, had picked 0.2: alpha_sweep_cpu.json.)
       "learn_alpha": False,
-      "init_alpha": 0.2,
+      "init_alpha": 1.0,
       # One gradient step per 8 transitions.
       "num_envs": 64,
       "updates_per_step": 8,
@@ -65,8 +68,8 @@ PROTOCOLS: dict[str, dict] = {
     "env": {
       "sensor": "route",
       "camera_depth": False,
-      # 32x32: at 64x64 one seed of an image row is about 190k conv updates (5000 episodes of
-      # about 300 steps, 64 envs, 8 updates per step), more than one 10-minute GPU command at
+      # 32x32: at 64x64 one seed of an image row is 190k-265k conv updates (5000 episodes of
+      # 300-420 steps, 64 envs, 8 updates per step), more than one 10-minute GPU command at
       # the measured learner speed (docs/perf_notes.md); 32x32 is about 4x fewer conv FLOPs
       # and bytes. Sensor rows render no image, so this changes nothing for them.
       "image_height": 32,
