@@ -41,7 +41,6 @@ import functools
 import json
 import os
 import platform
-import subprocess
 import time
 from importlib import metadata
 
@@ -49,7 +48,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rsdrl import agent_lib, agents, replay
+from eval import provenance
+from rsdrl import agent_lib, agents, presets, replay
 from rsdrl.config import Config
 
 VARIANTS = {
@@ -81,14 +81,7 @@ SECTIONS = ("updates", "memory", "loop", "brax_sac", "time_to_agent")
 
 def machine_info() -> dict:
   dev = jax.devices()[0]
-  commit = os.environ.get("RSDRL_COMMIT")
-  if not commit:
-    try:
-      commit = subprocess.check_output(
-        ["git", "rev-parse", "HEAD"], text=True, stderr=subprocess.DEVNULL
-      ).strip()
-    except (OSError, subprocess.CalledProcessError):
-      commit = "unknown"
+  commit = provenance.commit(short=False)
 
   def version(name):
     try:
@@ -333,7 +326,6 @@ def _side_by_side_settings(args) -> dict:
   its prefill of ceil(learning_starts / num_envs) steps; the prefill is rounded up to whole
   steps of every env (and by one more step where the epochs would not divide evenly), the
   same on both sides."""
-  from rsdrl import presets
 
   n, chunk, epochs = args.sbs_num_envs, presets.MAX_CHUNK_STEPS, args.sbs_brax_epochs
   per_epoch = max(chunk, args.sbs_steps_per_epoch - args.sbs_steps_per_epoch % chunk)
@@ -368,7 +360,6 @@ def _ours(config) -> tuple[dict, object]:
   chunks), without the host loop's logging and checkpoints; (record, deterministic policy)."""
   import envs
 
-  from rsdrl import presets
   from rsdrl import train as train_lib
   from rsdrl.config import random_steps
 
@@ -559,7 +550,6 @@ def bench_side_by_side(args) -> dict:
 def time_to_agent_config(args) -> Config:
   """The time-to-agent run's config: the protocol (for its obs), then the learner variant,
   then ``--tta-set``; later keys win."""
-  from rsdrl import presets
   from train.cli import parse_overrides
 
   sets, env_sets = parse_overrides(args.tta_set or [], "CarTrack")
@@ -577,7 +567,6 @@ def bench_time_to_agent(args) -> dict:
   policy. The wall clock counts everything from building the trainer to the last epoch,
   compile included; the held-out rollout is timed apart."""
   from eval import evaluate
-  from rsdrl import presets
 
   config = time_to_agent_config(args)
   record, policy = _ours(config)
@@ -652,7 +641,7 @@ def parse_args(argv=None):
   p.add_argument(
     "--tta-protocol",
     default="cpu-quick",
-    choices=["cpu-quick", "paper"],
+    choices=sorted(presets.PROTOCOLS),
     help="time to agent: the protocol (rsdrl/presets.py)",
   )
   p.add_argument("--tta-variant", default=None, choices=sorted(VARIANTS))

@@ -33,7 +33,6 @@ import json
 import os
 import shutil
 import signal
-import subprocess
 import sys
 import tempfile
 import time
@@ -41,6 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
+from eval import provenance
 from rsdrl import presets
 
 # The protocol every Table I row uses. `config`: rsdrl Config keys (the same for all rows);
@@ -217,27 +217,6 @@ class _TimeLimit:
       signal.signal(signal.SIGALRM, self._old)
 
 
-def _commit() -> str:
-  """This checkout's commit (+dirty), or RSDRL_COMMIT where set (a copied tree whose git
-  metadata is stale, such as the GPU machine's)."""
-  if os.environ.get("RSDRL_COMMIT"):
-    return os.environ["RSDRL_COMMIT"]
-  try:
-    root = Path(__file__).resolve().parent.parent
-    head = subprocess.run(
-      ["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True
-    ).stdout.strip()
-    dirty = subprocess.run(
-      ["git", "status", "--porcelain", "--untracked-files=no"],
-      cwd=root,
-      capture_output=True,
-      text=True,
-    ).stdout.strip()
-    return head + ("+dirty" if dirty else "") if head else "unknown"
-  except OSError:
-    return "unknown"
-
-
 def _curve_rows(metrics_path: Path, num_seeds: int) -> list[dict]:
   """Per-seed (episodes, return) per logged epoch, from the loop's metrics.jsonl.
 
@@ -369,7 +348,7 @@ def run_part(
     "config": config.to_dict(),
     "device": jax.devices()[0].device_kind,
     "backend": jax.default_backend(),
-    "commit": _commit(),
+    "commit": provenance.commit(),
     "curve": _curve_rows(run_dir / "metrics.jsonl", config.num_seeds),
     "eval": seeds,
   }
