@@ -98,8 +98,9 @@ def main(argv=None) -> int:
   failed = []
   for name in todo:
     file, module, extra, estimate = PARTS[name]
-    if done(name, out):
-      print(f"{name}: done ({done(name, out)})", flush=True)
+    found = done(name, out)
+    if found:
+      print(f"{name}: done ({found})", flush=True)
       continue
     left = None if args.time_limit is None else args.time_limit - (time.perf_counter() - start)
     if left is not None and left < estimate:

@@ -4,8 +4,8 @@
     python -m eval.bench_plots --env A.json --learner B.json --out-dir DIR
 
 Two figures:
-  bench_env_scaling.png      env steps/s against the number of envs, one line per case
-                             (physics, sensor, fusion, ...) and file (its device in the label);
+  bench_env_scaling.png      env steps/s against the number of envs, one panel per device,
+                             one line per case (physics, sensor, fusion, ...) and file;
   bench_learner_scaling.png  the learner's ms per update and transitions per second
                              (batch x updates/s) against the batch size, one line per
                              algo / obs / variant and file.
@@ -28,15 +28,14 @@ def _device(data: dict) -> str:
 
 
 def env_series(paths) -> dict:
-  """label -> sorted [(envs, env steps/s)] from eval.bench_env JSONs."""
-  out = defaultdict(list)
+  """device -> label -> sorted [(envs, env steps/s)] from eval.bench_env JSONs."""
+  out = defaultdict(lambda: defaultdict(list))
   for path in paths:
     data = json.loads(Path(path).read_text())
     for r in data.get("results", []):
-      out[f"{r['case']} [{_device(data)}, {Path(path).stem}]"].append(
-        (r["batch"], r["env_steps_per_s"])
-      )
-  return {k: sorted(v) for k, v in out.items()}
+      label = f"{r['case']} [{Path(path).stem}]"
+      out[_device(data)][label].append((r["batch"], r["env_steps_per_s"]))
+  return {d: {k: sorted(v) for k, v in series.items()} for d, series in out.items()}
 
 
 def learner_series(paths) -> dict:
@@ -68,21 +67,24 @@ def plot(env_paths, learner_paths, out_dir: Path) -> list[Path]:
 
   written = []
   out_dir.mkdir(parents=True, exist_ok=True)
+
+  def save(fig, name):
+    fig.tight_layout()
+    written.append(out_dir / name)
+    fig.savefig(written[-1], dpi=100)
+    plt.close(fig)
+
   env = env_series(env_paths)
   if env:
     # One panel per device: a CPU and a GPU differ by 100x in both axes.
-    devices = sorted({label.split("[")[1].split(",")[0] for label in env})
-    fig, axes = plt.subplots(1, len(devices), figsize=(6.5 * len(devices), 4.8), squeeze=False)
-    for ax, device in zip(axes[0], devices):
-      _plot(ax, {k: v for k, v in env.items() if k.split("[")[1].startswith(device + ",")})
+    fig, axes = plt.subplots(1, len(env), figsize=(6.5 * len(env), 4.8), squeeze=False)
+    for ax, device in zip(axes[0], sorted(env)):
+      _plot(ax, env[device])
       ax.set_title(device, fontsize=10)
       ax.set_xlabel("parallel envs")
       ax.set_ylabel("env steps / s")
       ax.legend(fontsize=6, loc="best")
-    fig.tight_layout()
-    written.append(out_dir / "bench_env_scaling.png")
-    fig.savefig(written[-1], dpi=100)
-    plt.close(fig)
+    save(fig, "bench_env_scaling.png")
   learner = learner_series(learner_paths)
   if learner:
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.5))
@@ -93,10 +95,7 @@ def plot(env_paths, learner_paths, out_dir: Path) -> list[Path]:
     b.set_xlabel("batch size")
     b.set_ylabel("transitions / s through the learner")
     a.legend(fontsize=6, loc="upper left")
-    fig.tight_layout()
-    written.append(out_dir / "bench_learner_scaling.png")
-    fig.savefig(written[-1], dpi=100)
-    plt.close(fig)
+    save(fig, "bench_learner_scaling.png")
   return written
 
 

@@ -222,7 +222,7 @@ def test_bench_plots_from_json(tmp_path, capsys):
       }
     )
   )
-  assert bench_plots.env_series([env])["fusion [cpu, bench_env_x]"] == [(16, 16e3), (64, 64e3)]
+  assert bench_plots.env_series([env])["cpu"]["fusion [bench_env_x]"] == [(16, 16e3), (64, 64e3)]
   args = ["--env", str(env), "--learner", str(learner), "--out-dir", str(tmp_path)]
   assert bench_plots.main(args) == 0
   for name in ("bench_env_scaling.png", "bench_learner_scaling.png"):
