@@ -57,9 +57,17 @@ PROTOCOLS: dict[str, dict] = {
       # cpu-quick regime, lr 1e-3 and 60k steps, had picked 0.2: alpha_sweep_cpu.json.)
       "learn_alpha": False,
       "init_alpha": 1.0,
-      # One gradient step per 8 transitions.
-      "num_envs": 64,
-      "updates_per_step": 8,
+      # One gradient step per 32 transitions (128 envs, 4 updates per vectorised step), for
+      # every row. It was one per 8 (64 envs x 8): the sensor rows ran so
+      # (docs/results/table1_u8/), but one seed of an image row is then about 265k conv
+      # updates, and the 32x32 bf16 SAC fusion update measured 2.6 ms at batch 256 on an H100
+      # (docs/results/bench_gpu_sac_32px_protocol.json): 690 s of updates alone, more than
+      # one 10-minute GPU command, and a part cannot resume in a later command (its 1e6
+      # buffer does not travel). At one per 32 a seed is about 66k updates (about 3 min).
+      # SAC fusion reached every held-out goal from 7.3k updates in the time-to-agent bench
+      # (docs/results/bench_gpu_time_to_agent.json), so 66k is not starved.
+      "num_envs": 128,
+      "updates_per_step": 4,
       "batch_size": 256,
       "steps_per_epoch": 50,
       "learning_starts": 5_000,
@@ -68,10 +76,9 @@ PROTOCOLS: dict[str, dict] = {
     "env": {
       "sensor": "route",
       "camera_depth": False,
-      # 32x32: at 64x64 one seed of an image row is 190k-265k conv updates (5000 episodes of
-      # 300-420 steps, 64 envs, 8 updates per step), more than one 10-minute GPU command at
-      # the measured learner speed (docs/perf_notes.md); 32x32 is about 4x fewer conv FLOPs
-      # and bytes. Sensor rows render no image, so this changes nothing for them.
+      # 32x32: about 4x fewer conv FLOPs and bytes than 64x64 (docs/perf_notes.md), so that
+      # one seed of an image row fits one 10-minute GPU command. Sensor rows render no image,
+      # so this changes nothing for them.
       "image_height": 32,
       "image_width": 32,
       "randomize_weather": True,
