@@ -372,6 +372,50 @@ def load_parts(out: Path) -> dict[str, dict]:
   return {p.stem: json.loads(p.read_text()) for p in sorted(folder.glob("*.json"))}
 
 
+# Config keys that say how a part was run or logged, not what it trained.
+RUNTIME_KEYS = frozenset(
+  {"progress", "log_every", "checkpoint_every", "checkpoint_buffer", "eval_every", "devices"}
+  | {"eval_envs", "eval_steps"}
+)
+
+
+def stale_keys(protocol: dict, payload: dict) -> dict[str, tuple]:
+  """{key: (stored, now)} for each training setting where a done part differs from what the
+  protocol would run today (a protocol change since the part ran). Keys only one side has are
+  not compared (a field added to Config since)."""
+  by_name = {p.name: p for p in parts(protocol)}
+  if payload["part"] not in by_name:
+    return {"part": (payload["part"], None)}
+  config, _ = make_config(protocol, by_name[payload["part"]])
+  now = json.loads(json.dumps(config.to_dict()))
+  then = payload["config"]
+  return {
+    k: (then[k], now[k])
+    for k in sorted(now.keys() & then.keys())
+    if k not in RUNTIME_KEYS and then[k] != now[k]
+  }
+
+
+def check_not_stale(protocol: dict, out: Path, done: dict[str, dict]) -> None:
+  """Refuses a table that would mix protocols: raises, naming each part run under other
+  settings, before anything is trained or written."""
+  stale = {name: stale_keys(protocol, p) for name, p in done.items()}
+  stale = {name: keys for name, keys in stale.items() if keys}
+  if stale:
+    lines = [
+      f"  {out / 'parts' / name}.json: "
+      + ", ".join(f"{k} {a!r} (protocol now {b!r})" for k, (a, b) in keys.items())
+      for name, keys in stale.items()
+    ]
+    raise ValueError(
+      f"{len(stale)} done part(s) ran under other settings than the {protocol['name']!r} "
+      "protocol has now, and the table would mix them:\n"
+      + "\n".join(lines)
+      + f"\nMove them out of {out}/parts (e.g. to a folder of their own, as "
+      "docs/results/table1_u8/), or pass --out to build the table elsewhere."
+    )
+
+
 STAT_KEYS = (
   "rmse_mean",
   "step_abs_min",
@@ -550,6 +594,7 @@ def run_table(
   writes the report. Returns the report's rows."""
   start = time.perf_counter()
   done = load_parts(out)
+  check_not_stale(protocol, out, done)
   todo = [p for p in parts(protocol, extra) if only is None or p.name in only or p.row.name in only]
   if only:
     known = {p.name for p in parts(protocol)} | {p.row.name for p in parts(protocol)}
@@ -598,12 +643,15 @@ def main(argv=None) -> int:
       state = "pending"
       if p.name in done:
         state = "done" if done[p.name]["complete"] else "incomplete"
+        if stale_keys(protocol, done[p.name]):
+          state += ", under other settings (stale)"
       print(f"{p.name:<32} {state}")
     return 0
-  if args.report:
-    report(protocol, out)
-    return 0
   try:
+    if args.report:
+      check_not_stale(protocol, out, load_parts(out))
+      report(protocol, out)
+      return 0
     run_table(
       protocol,
       out,

@@ -179,6 +179,18 @@ def test_small_table_end_to_end(tmp_path):
   logs.clear()
   table.run_table(table.SMALL_PROTOCOL, out, runs, only=["sac-sensor"], log=logs.append)
   assert not any(line.startswith("part ") for line in logs)
+  # A part done under other settings (a protocol changed since) is refused, named with the
+  # key, before anything runs or is written; the part's file is left as it was.
+  path = out / "parts/sac-sensor.s0-1.json"
+  part["config"]["updates_per_step"] = 99
+  path.write_text(json.dumps(part))
+  before = path.read_bytes()
+  assert table.stale_keys(table.SMALL_PROTOCOL, part) == {"updates_per_step": (99, 1)}
+  with pytest.raises(
+    ValueError, match=r"sac-sensor\.s0-1\.json: updates_per_step 99 \(protocol now 1\)"
+  ):
+    table.run_table(table.SMALL_PROTOCOL, out, runs, only=["ddpg-sensor"], log=logs.append)
+  assert path.read_bytes() == before and not (out / "parts/ddpg-sensor.s0-1.json").exists()
 
 
 def test_time_limit_sends_sigterm():
