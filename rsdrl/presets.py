@@ -57,7 +57,7 @@ PROTOCOLS: dict[str, dict] = {
       # cpu-quick regime, lr 1e-3 and 60k steps, had picked 0.2: alpha_sweep_cpu.json.)
       "learn_alpha": False,
       "init_alpha": 1.0,
-      # One gradient step per 32 transitions (128 envs, 4 updates per vectorised step), for
+      # One gradient step per 32 transitions (64 envs, 2 updates per vectorised step), for
       # every row. It was one per 8 (64 envs x 8): the sensor rows ran so
       # (docs/results/table1_u8/), but one seed of an image row is then about 265k conv
       # updates, and the 32x32 bf16 SAC fusion update measured 2.6 ms at batch 256 on an H100
@@ -66,8 +66,8 @@ PROTOCOLS: dict[str, dict] = {
       # buffer does not travel). At one per 32 a seed is about 66k updates (about 3 min).
       # SAC fusion reached every held-out goal from 7.3k updates in the time-to-agent bench
       # (docs/results/bench_gpu_time_to_agent.json), so 66k is not starved.
-      "num_envs": 128,
-      "updates_per_step": 4,
+      "num_envs": 64,
+      "updates_per_step": 2,
       "batch_size": 256,
       "steps_per_epoch": 50,
       "learning_starts": 5_000,
