@@ -55,7 +55,10 @@ PAPER_PROTOCOL = {
   "steps_per_episode": 400,
   "seeds": (0, 1, 2),
   # Seeds trained side by side (vmapped) in one part, per obs; sized to fit one 10-min command.
-  "seeds_per_part": {"sensor": 3, "image": 1, "fusion": 1},
+  # The 32x32 conv update is bound by a fixed cost per kernel on a GPU (2.6 ms at batch 256 on
+  # an H100, 5-6x its byte floor: docs/results/bench_gpu_sac_32px_protocol_variants.json), so
+  # three vmapped seeds cost far less than three one-seed parts.
+  "seeds_per_part": {"sensor": 3, "image": 3, "fusion": 3},
   # The protocol's training and env keys live in rsdrl/presets.py (`--protocol paper`).
   "config": {
     **presets.PROTOCOLS["paper"]["config"],

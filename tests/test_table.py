@@ -124,16 +124,16 @@ def test_rgb_only_camera_and_variant_errors():
 def test_parts_and_names():
   names = [p.name for p in table.parts(table.PAPER_PROTOCOL)]
   assert len(names) == len(set(names))
-  assert "sac-sensor.s0-2" in names and "sac-fusion.s0" in names and "ddpg-image.s2" in names
-  assert "sac-sensor-world.s0-2" in names and "sac-fusion-rgbd.s0" in names
+  assert "sac-sensor.s0-2" in names and "sac-fusion.s0-2" in names and "ddpg-image.s0-2" in names
+  assert "sac-sensor-world.s0-2" in names and "sac-fusion-rgbd.s0-2" in names
   rows = {p.row.name for p in table.parts(table.PAPER_PROTOCOL, extra=False)}
   assert rows == set(table.PAPER_TABLE)
   # Rows differ in algo and obs; rows with an image also compute their convs in bf16.
   by_name = {p.name: p for p in table.parts(table.PAPER_PROTOCOL)}
-  fusion, _ = table.make_config(table.PAPER_PROTOCOL, by_name["ddpg-fusion.s1"])
+  fusion, _ = table.make_config(table.PAPER_PROTOCOL, by_name["ddpg-fusion.s0-2"])
   sensor, by_episodes = table.make_config(table.PAPER_PROTOCOL, by_name["sac-sensor.s0-2"])
   assert by_episodes and sensor.total_episodes == fusion.total_episodes == 5000
-  assert (fusion.algo, fusion.obs, fusion.seed, fusion.num_seeds) == ("ddpg", "fusion", 1, 1)
+  assert (fusion.algo, fusion.obs, fusion.seed, fusion.num_seeds) == ("ddpg", "fusion", 0, 3)
   assert fusion.compute_dtype == "bfloat16" and sensor.compute_dtype == "float32"
   env = dict(fusion.env_overrides)
   assert (env["image_height"], env["image_width"], env["camera_depth"]) == (32, 32, False)
