@@ -358,6 +358,12 @@ class CarTrack(Env):
     return self._mj_model
 
   @property
+  def nv(self) -> int:
+    """Degrees of freedom: the size of the matrices MJX factors every step (mass matrix, Newton
+    Hessian, implicit integrator); `rsdrl.train.cpu_step_chunk` sizes CPU batches by it."""
+    return self._mj_model.nv
+
+  @property
   def num_layouts(self) -> int:
     return 0 if self._bank is None else int(self._bank.points.shape[0])
 

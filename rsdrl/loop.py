@@ -347,6 +347,7 @@ def run(
     "num_envs": sizes.num_envs,
     "num_seeds": sizes.num_seeds,
     "chunk_steps": sizes.chunk_steps,
+    "env_chunk": sizes.env_chunk,
     "replay_bytes": sizes.replay_bytes,
     "env_state_bytes": sizes.env_state_bytes,
     "device": dev.device_kind,

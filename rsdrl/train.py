@@ -80,6 +80,7 @@ class Sizes(NamedTuple):
   env_state_bytes: int  # all seeds' env batches (over all devices)
   num_devices: int  # devices of the data mesh
   sample_shards: int  # blocks of env columns a batch is drawn from (replay.sample)
+  env_chunk: int | None = None  # envs per chunk of the CPU env step (cpu_step_chunk); None: all
 
 
 class Trainer(NamedTuple):
@@ -195,6 +196,54 @@ def derive_sizes(
   )
 
 
+# jaxlib's CPU LAPACK kernels (the Cholesky that MJX runs for the mass matrix, the Newton solver
+# and the implicit integrator) split a batch worth more than about 200k FLOP into tasks on XLA's
+# intra-op thread pool, and block the pool thread that runs them until those tasks finish
+# (`GetLapackBatchChunkSize` / `ParallelBatchMap` in jaxlib's lapack_kernels.cc). An MJX step
+# has two such factorizations that do not depend on each other; when both run at once on a
+# two-thread pool (a 2-core machine), each thread waits for tasks that no free thread is left to
+# run, and the process hangs for ever, idle (gdb: both `tf_XLAEigen` threads in
+# `CholeskyFactorization`, the main thread in `BlockUntilReady`). Measured on the 2-core CPU:
+# 512 envs x 1 seed and 128 x 3 hang in the first chunk, 64 x 3 ran for hours; the XLA flag
+# `--xla_cpu_multi_thread_eigen=false` does not help. Under the threshold the kernel runs
+# inline, so on a CPU the env step runs in chunks small enough for that.
+_LAPACK_PARALLEL_FLOP = 200_000
+
+
+def cpu_step_chunk(nv: int | None, num_envs: int, num_seeds: int) -> int | None:
+  """Envs per chunk of one seed's vectorised env step on a CPU, such that ``num_seeds`` x chunk
+  batched nv x nv Choleskys stay under jaxlib's parallel split (347 matrices for the car's
+  nv = 12); None when no chunking is needed (every env fits, or the env has no ``nv``)."""
+  if nv is None:
+    return None
+  limit = (_LAPACK_PARALLEL_FLOP - 1) // max(1, nv**3 // 3)
+  chunk = max(1, limit // num_seeds)
+  return None if num_envs <= chunk else chunk
+
+
+def batched(fn, chunk: int | None):
+  """``jax.vmap(fn)`` over the leading axis of every argument, or with ``chunk`` a loop
+  (``lax.map``) over chunks of ``chunk``, plus one vmap of the remainder: the same values from
+  batched kernels of at most ``chunk``. (Not ``lax.map(batch_size=)``, whose reshape fails on
+  the env state's zero-size leaves.)"""
+  vfn = jax.vmap(fn)
+  if chunk is None:
+    return vfn
+
+  def run(*args):
+    n = jax.tree.leaves(args)[0].shape[0]
+    k, rest = divmod(n, chunk)
+    head = jax.tree.map(lambda x: x[: k * chunk].reshape((k, chunk) + x.shape[1:]), args)
+    out = jax.lax.map(lambda a: vfn(*a), head)
+    out = jax.tree.map(lambda y: y.reshape((k * chunk,) + y.shape[2:]), out)
+    if rest:
+      tail = vfn(*jax.tree.map(lambda x: x[k * chunk :], args))
+      out = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), out, tail)
+    return out
+
+  return run
+
+
 def _first(tree):
   return jax.tree.map(lambda x: x[:1], tree)
 
@@ -215,10 +264,16 @@ def make_train(
   eval_env = env if eval_env is None else eval_env
   agent = agents.get(config.algo)
   n = config.num_envs
-  reset_batch = lambda key: jax.vmap(env.reset)(jax.random.split(key, n))  # noqa: E731
+  on_cpu = mesh.devices.flat[0].platform == "cpu"
+  # Single-device CPU runs only: a chunked loop would cut across the env axis's sharding.
+  chunk = cpu_step_chunk(getattr(env.unwrapped, "nv", None), n, config.num_seeds)
+  chunk = chunk if on_cpu and num_devices == 1 else None
+  step_envs, reset_envs = batched(env.step, chunk), batched(env.reset, chunk)
+  reset_batch = lambda key: reset_envs(jax.random.split(key, n))  # noqa: E731
   reset_shape = jax.eval_shape(reset_batch, jax.random.PRNGKey(0))
   obs_spec = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), reset_shape.obs)
   sizes = derive_sizes(config, env, obs_spec, reset_shape, num_devices, sample_shards)
+  sizes = sizes._replace(env_chunk=chunk)
   replicated = NamedSharding(mesh, P())
   by_batch = NamedSharding(mesh, P(DATA))
   episode_keys = frozenset(f"train/{k}" for k in reset_shape.metrics)
@@ -242,7 +297,7 @@ def make_train(
     policy_action = agent.act(s.agent, obs, k_act, deterministic=False)
     random_action = jax.random.uniform(k_rand, (n, a_size), minval=-1.0, maxval=1.0)
     action = jnp.where(iteration < sizes.random_iters, random_action, policy_action)
-    next_state = jax.vmap(env.step)(s.env_state, action)
+    next_state = step_envs(s.env_state, action)
     done = next_state.done
     truncated = next_state.info["truncation"] * done
     terminated = done * (1.0 - truncated)

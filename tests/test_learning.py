@@ -119,3 +119,41 @@ def test_learns_probe_with_fusion(tiny_config, probe, optimum):
   print(f"{algo}/{obs}: learned return {ret:.3f}, optimum {optimum:.3f}, goal {goal:.2f}")
   assert goal >= 0.9
   assert ret >= optimum - 0.15 * abs(optimum)
+
+
+# ---- the CPU env step in chunks (jaxlib's batched-Cholesky deadlock; rsdrl/train.py) ----------
+def test_cpu_step_chunk_keeps_cholesky_inline():
+  # The car: nv = 12, a 12x12 Cholesky costs 12**3 // 3 = 576 FLOP in jaxlib's heuristic, which
+  # goes parallel (and can deadlock a 2-thread pool) from 200,000 FLOP: 347 matrices at most.
+  assert train.cpu_step_chunk(12, 512, 1) == 347
+  assert train.cpu_step_chunk(12, 128, 3) == 115 and 3 * 115 * 576 < 200_000
+  assert train.cpu_step_chunk(12, 64, 3) is None  # 192 matrices: one batch, as before
+  assert train.cpu_step_chunk(None, 10**6, 1) is None  # an env without MJX physics (the probe)
+
+
+def test_batched_matches_vmap_with_small_kernels():
+  def fn(x, tree):
+    chol = jnp.linalg.cholesky(x @ x.T + 4.0 * jnp.eye(4))
+    return {"chol": chol, "empty": tree["empty"] * 2.0, "s": tree["s"] + chol.sum()}
+
+  n = 8  # chunks of 3: two in the loop, a remainder of 2
+  x = jax.random.normal(jax.random.PRNGKey(0), (n, 4, 4))
+  tree = {"empty": jnp.zeros((n, 0, 3)), "s": jnp.arange(n, dtype=jnp.float32)}
+  want = jax.vmap(fn)(x, tree)
+  got = jax.jit(train.batched(fn, 3))(x, tree)
+  assert jax.tree.map(jnp.shape, got) == jax.tree.map(jnp.shape, want)
+  for k in want:
+    np.testing.assert_allclose(got[k], want[k], rtol=1e-6)
+  # Every batched Cholesky the chunked version runs holds at most 3 matrices.
+  jaxpr = jax.make_jaxpr(train.batched(fn, 3))(x, tree)
+
+  def chol_batches(jaxpr):
+    for eqn in jaxpr.eqns:
+      if eqn.primitive.name == "cholesky":
+        yield eqn.invars[0].aval.shape[0]
+      for sub in jax.core.jaxprs_in_params(eqn.params):
+        yield from chol_batches(sub)
+
+  batches = list(chol_batches(jaxpr.jaxpr))
+  assert batches and max(batches) <= 3
+  assert train.batched(fn, None)(x, tree)["chol"].shape == (n, 4, 4)
