@@ -55,10 +55,12 @@ PAPER_PROTOCOL = {
   "steps_per_episode": 400,
   "seeds": (0, 1, 2),
   # Seeds trained side by side (vmapped) in one part, per obs; sized to fit one 10-min command.
-  # The 32x32 conv update is bound by a fixed cost per kernel on a GPU (2.6 ms at batch 256 on
-  # an H100, 5-6x its byte floor: docs/results/bench_gpu_sac_32px_protocol_variants.json), so
-  # three vmapped seeds cost far less than three one-seed parts.
-  "seeds_per_part": {"sensor": 3, "image": 3, "fusion": 3},
+  # Rows with an image: one seed per part. Three vmapped seeds were tried on an H100 (commit
+  # 9392fff, docs/results/table1_gpu_partial/): 5,780 env steps/s over the 3 seeds, i.e. 33 ms
+  # per loop step of 192 envs and 2 updates, so about 15 ms per vmapped 3-seed conv update
+  # against 2.6 ms for one seed (bench_gpu_sac_32px_protocol.json): a 3-seed part needs about
+  # 18 minutes, one seed about 6.
+  "seeds_per_part": {"sensor": 3, "image": 1, "fusion": 1},
   # The protocol's training and env keys live in rsdrl/presets.py (`--protocol paper`).
   "config": {
     **presets.PROTOCOLS["paper"]["config"],
@@ -511,6 +513,60 @@ def markdown(protocol: dict, rows: list[dict]) -> str:
   return "\n".join(lines) + "\n"
 
 
+# Env steps per seed at which `returns_at_steps` compares rows: the same data for every row,
+# whatever its episode lengths (rows stopped early still line up with the others).
+RETURN_MILESTONES = (100_000, 200_000, 350_000, 700_000, 1_000_000, 2_000_000)
+
+
+def returns_at_steps(
+  rows: list[dict], done: dict[str, dict], milestones=RETURN_MILESTONES, window: int = 10
+) -> dict[str, list]:
+  """Per row label: for each milestone, (mean, std) over the row's seeds of the mean training
+  return of the episodes ending in the ``window`` logged epochs up to that many env steps per
+  seed; None where a part stopped before it."""
+  out = {}
+  for r in rows:
+    parts = [p for p in done.values() if p["row"] == r["row"] and p["curve"]]
+    if not parts:
+      continue
+    values = []
+    for m in milestones:
+      per_seed = []
+      for p in parts:
+        steps = np.array([c["env_steps"] for c in p["curve"]])
+        if steps[-1] < m:
+          break
+        i = int(np.searchsorted(steps, m))
+        ret = np.array(
+          [[np.nan if v is None else v for v in c["episode_return"]] for c in p["curve"]], float
+        )
+        per_seed += list(np.nanmean(ret[max(0, i - window + 1) : i + 1], axis=0))
+      else:
+        values.append((float(np.mean(per_seed)), float(np.std(per_seed))))
+        continue
+      values.append(None)
+    out[r["label"]] = values
+  return out
+
+
+def returns_markdown(table: dict[str, list], milestones=RETURN_MILESTONES) -> str:
+  head = "| Method | " + " | ".join(f"{m / 1e6:g}M" for m in milestones) + " |"
+  lines = [
+    "## Training return at equal env steps",
+    "",
+    "Mean return of the training episodes that ended in the 10 logged epochs up to each number "
+    "of env steps per seed, mean ± std over seeds: rows compared on the same data, including "
+    "rows stopped before the budget (blank: not reached).",
+    "",
+    head,
+    "|" + "---|" * (len(milestones) + 1),
+  ]
+  for label, values in table.items():
+    cells = ["" if v is None else f"{v[0]:.0f} ± {v[1]:.0f}" for v in values]
+    lines.append(f"| {label} | " + " | ".join(cells) + " |")
+  return "\n".join(lines) + "\n"
+
+
 def plot_paths(rows: list[dict], done: dict[str, dict], path: Path) -> None:
   import matplotlib
 
@@ -550,12 +606,14 @@ def report(protocol: dict, out: Path, log=print) -> list[dict]:
   out.mkdir(parents=True, exist_ok=True)
   done = load_parts(out)
   rows = aggregate(protocol, done)
-  (out / "table1.md").write_text(markdown(protocol, rows))
+  returns = returns_at_steps(rows, done)
+  (out / "table1.md").write_text(markdown(protocol, rows) + "\n" + returns_markdown(returns))
   evaluate.write_json(
     out / "table1.json",
     {
       "protocol": {k: v for k, v in protocol.items()},
       "rows": rows,
+      "returns_at_env_steps": {"env_steps": list(RETURN_MILESTONES), "rows": returns},
       "parts": {
         name: {k: p[k] for k in ("row", "seeds", "complete", "device", "commit", "trained")}
         for name, p in done.items()

@@ -124,16 +124,16 @@ def test_rgb_only_camera_and_variant_errors():
 def test_parts_and_names():
   names = [p.name for p in table.parts(table.PAPER_PROTOCOL)]
   assert len(names) == len(set(names))
-  assert "sac-sensor.s0-2" in names and "sac-fusion.s0-2" in names and "ddpg-image.s0-2" in names
-  assert "sac-sensor-world.s0-2" in names and "sac-fusion-rgbd.s0-2" in names
+  assert "sac-sensor.s0-2" in names and "sac-fusion.s0" in names and "ddpg-image.s2" in names
+  assert "sac-sensor-world.s0-2" in names and "sac-fusion-rgbd.s0" in names
   rows = {p.row.name for p in table.parts(table.PAPER_PROTOCOL, extra=False)}
   assert rows == set(table.PAPER_TABLE)
   # Rows differ in algo and obs; rows with an image also compute their convs in bf16.
   by_name = {p.name: p for p in table.parts(table.PAPER_PROTOCOL)}
-  fusion, _ = table.make_config(table.PAPER_PROTOCOL, by_name["ddpg-fusion.s0-2"])
+  fusion, _ = table.make_config(table.PAPER_PROTOCOL, by_name["ddpg-fusion.s1"])
   sensor, by_episodes = table.make_config(table.PAPER_PROTOCOL, by_name["sac-sensor.s0-2"])
   assert by_episodes and sensor.total_episodes == fusion.total_episodes == 5000
-  assert (fusion.algo, fusion.obs, fusion.seed, fusion.num_seeds) == ("ddpg", "fusion", 0, 3)
+  assert (fusion.algo, fusion.obs, fusion.seed, fusion.num_seeds) == ("ddpg", "fusion", 1, 1)
   assert fusion.compute_dtype == "bfloat16" and sensor.compute_dtype == "float32"
   env = dict(fusion.env_overrides)
   assert (env["image_height"], env["image_width"], env["camera_depth"]) == (32, 32, False)
@@ -230,3 +230,22 @@ def test_curves_cli_plots_panels_and_refuses_bad_input(tmp_path, capsys):
     with pytest.raises(SystemExit):
       curves.main(argv + ["--out", str(out)])
     assert message in capsys.readouterr().err
+
+
+def test_returns_at_equal_env_steps():
+  """Hand-computed: two one-seed parts of a row; milestone 300 averages the 2 epochs up to it."""
+  curve = lambda rets: [  # noqa: E731
+    {"env_steps": 100 * (i + 1), "episodes": [i], "episode_return": [r]} for i, r in enumerate(rets)
+  ]
+  done = {
+    "a.s0": {"row": "a", "curve": curve([1.0, None, 3.0, 5.0])},
+    "a.s1": {"row": "a", "curve": curve([2.0, 4.0, 6.0])},
+    "b.s0": {"row": "b", "curve": curve([7.0])},
+  }
+  rows = [{"row": "a", "label": "A"}, {"row": "b", "label": "B"}, {"row": "c", "label": "C"}]
+  got = table.returns_at_steps(rows, done, milestones=(100, 300, 400), window=2)
+  # 100: seeds 1 and 2; 300: mean(None, 3) = 3 and mean(4, 6) = 5; 400: seed 1 stopped at 300.
+  assert got["A"] == [(1.5, 0.5), (4.0, 1.0), None]
+  assert got["B"] == [(7.0, 0.0), None, None] and "C" not in got
+  text = table.returns_markdown(got, milestones=(100, 300, 400))
+  assert "| A | 2 ± 0 | 4 ± 1 |  |" in text
