@@ -31,6 +31,7 @@ import jax.numpy as jnp
 
 import envs
 from eval.bench import machine_info
+from rsdrl import train
 
 
 def _time(fn, *args, repeats: int = 3) -> float:
@@ -76,7 +77,11 @@ def bench_case(case: str, batch: int, steps: int, size: int) -> dict:
   name, obs, extra = _CASES[case]
   env = envs.make(name, {"obs": obs, "image_height": size, "image_width": size, **extra})
   bare = env.unwrapped
-  state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), batch))
+  # On a CPU, batches above jaxlib's parallel Cholesky split run in chunks, as the trainer does
+  # (rsdrl.train.cpu_step_chunk: unchunked they can deadlock a 2-core machine).
+  chunk = train.cpu_step_chunk(bare.nv, batch, 1) if jax.default_backend() == "cpu" else None
+  vmap = lambda fn: train.batched(fn, chunk)  # noqa: E731
+  state = jax.jit(vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), batch))
   action = jnp.tile(jnp.array([[0.2, 0.05]]), (batch, 1))
 
   if case == "physics":
@@ -86,7 +91,7 @@ def bench_case(case: str, batch: int, steps: int, size: int) -> dict:
 
     @jax.jit
     def run(d):
-      return jax.lax.scan(lambda d, _: (jax.vmap(physics)(d), None), d, None, length=steps)[0]
+      return jax.lax.scan(lambda d, _: (vmap(physics)(d), None), d, None, length=steps)[0]
 
     seconds = _time(run, state.pipeline_state)
   elif case.startswith("camera"):
@@ -119,15 +124,14 @@ def bench_case(case: str, batch: int, steps: int, size: int) -> dict:
 
     @jax.jit
     def run(s):
-      return jax.lax.scan(
-        lambda s, _: (jax.vmap(env.step)(s, action), None), s, None, length=steps
-      )[0]
+      return jax.lax.scan(lambda s, _: (vmap(env.step)(s, action), None), s, None, length=steps)[0]
 
     seconds = _time(run, state)
   return {
     "case": case,
     "env": name,
     "batch": batch,
+    "env_chunk": chunk,
     "steps": steps,
     "image": size if obs == "fusion" else None,
     "overrides": extra,

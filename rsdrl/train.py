@@ -363,17 +363,20 @@ def make_train(
     """Deterministic policy on ``eval_envs`` fresh episodes per seed; stats of each env's first
     episode that ends within ``eval_steps`` steps (sums of per-step metrics)."""
     m = config.eval_envs
+    e_chunk = cpu_step_chunk(getattr(eval_env.unwrapped, "nv", None), m, config.num_seeds)
+    e_chunk = e_chunk if on_cpu and num_devices == 1 else None
+    eval_step, eval_reset = batched(eval_env.step, e_chunk), batched(eval_env.reset, e_chunk)
 
     def one_seed(agent_state, key):
       k_reset, k_act = jax.random.split(key)
-      env_state = jax.vmap(eval_env.reset)(jax.random.split(k_reset, m))
+      env_state = eval_reset(jax.random.split(k_reset, m))
       if m % num_devices == 0:  # the episodes split over the devices like the training envs
         env_state = jax.lax.with_sharding_constraint(env_state, by_batch)
 
       def body(carry, _):
         env_state, active, sums = carry
         action = agent.act(agent_state, env_state.obs, k_act, deterministic=True)
-        env_state = jax.vmap(eval_env.step)(env_state, action)
+        env_state = eval_step(env_state, action)
         sums = {k: sums[k] + env_state.metrics[k] * active for k in sums}
         return (env_state, active * (1.0 - env_state.done), sums), None
 
