@@ -61,6 +61,10 @@ PAPER_PROTOCOL = {
   # against 2.6 ms for one seed (bench_gpu_sac_32px_protocol.json): a 3-seed part needs about
   # 18 minutes, one seed about 6.
   "seeds_per_part": {"sensor": 3, "image": 1, "fusion": 1},
+  # A part starts only with at least this many seconds of `--time-limit` left: a one-seed image
+  # part is estimated at about 6 minutes on an H100, and one started with less time only ends
+  # incomplete (and a part cannot resume). The tiny protocol keeps the default of 60.
+  "min_part_s": 420,
   # The protocol's training and env keys live in rsdrl/presets.py (`--protocol paper`).
   "config": {
     **presets.PROTOCOLS["paper"]["config"],
@@ -78,6 +82,7 @@ PAPER_PROTOCOL = {
 SMALL_PROTOCOL = {
   **PAPER_PROTOCOL,
   "name": "small",
+  "min_part_s": 60,
   "episodes": 2,
   "steps_per_episode": 25,
   "seeds": (0, 1),

@@ -249,3 +249,18 @@ def test_returns_at_equal_env_steps():
   assert got["B"] == [(7.0, 0.0), None, None] and "C" not in got
   text = table.returns_markdown(got, milestones=(100, 300, 400))
   assert "| A | 2 ± 0 | 4 ± 1 |  |" in text
+
+
+def test_no_part_starts_without_time_for_it(tmp_path):
+  """A part that cannot finish in the time left is not started (it would only end incomplete)."""
+  logs = []
+  table.run_table(
+    table.PAPER_PROTOCOL,
+    tmp_path / "t",
+    tmp_path / "runs",
+    only=["sac-fusion.s0"],
+    time_limit=300,
+    log=logs.append,
+  )
+  assert any("stopping before part sac-fusion.s0" in m for m in logs)
+  assert not (tmp_path / "runs").exists() and not (tmp_path / "t" / "parts").exists()
