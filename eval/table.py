@@ -598,7 +598,8 @@ def plot_paths(rows: list[dict], done: dict[str, dict], path: Path) -> None:
         fontsize=8,
       )
       ax.tick_params(labelsize=7)
-  axes[0][0].legend(fontsize=7, loc="best")
+  if shown:
+    axes[0][0].legend(fontsize=7, loc="best")
   fig.tight_layout()
   fig.savefig(path, dpi=100)
   plt.close(fig)
