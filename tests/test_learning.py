@@ -1,6 +1,7 @@
 """End-to-end learning on the probe env (known optimum) and trace counts of the jitted chunk."""
 
 import jax
+import jax.extend
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -151,7 +152,7 @@ def test_batched_matches_vmap_with_small_kernels():
     for eqn in jaxpr.eqns:
       if eqn.primitive.name == "cholesky":
         yield eqn.invars[0].aval.shape[0]
-      for sub in jax.core.jaxprs_in_params(eqn.params):
+      for sub in jax.extend.core.jaxprs_in_params(eqn.params):
         yield from chol_batches(sub)
 
   batches = list(chol_batches(jaxpr.jaxpr))
