@@ -264,10 +264,14 @@ def make_train(
   eval_env = env if eval_env is None else eval_env
   agent = agents.get(config.algo)
   n = config.num_envs
-  on_cpu = mesh.devices.flat[0].platform == "cpu"
-  # Single-device CPU runs only: a chunked loop would cut across the env axis's sharding.
-  chunk = cpu_step_chunk(getattr(env.unwrapped, "nv", None), n, config.num_seeds)
-  chunk = chunk if on_cpu and num_devices == 1 else None
+  # Chunked on a single-device CPU only: a chunked loop would cut across the env axis's sharding.
+  chunk_envs = mesh.devices.flat[0].platform == "cpu" and num_devices == 1
+
+  def env_chunk(e, count):
+    nv = getattr(e.unwrapped, "nv", None)
+    return cpu_step_chunk(nv, count, config.num_seeds) if chunk_envs else None
+
+  chunk = env_chunk(env, n)
   step_envs, reset_envs = batched(env.step, chunk), batched(env.reset, chunk)
   reset_batch = lambda key: reset_envs(jax.random.split(key, n))  # noqa: E731
   reset_shape = jax.eval_shape(reset_batch, jax.random.PRNGKey(0))
@@ -363,8 +367,7 @@ def make_train(
     """Deterministic policy on ``eval_envs`` fresh episodes per seed; stats of each env's first
     episode that ends within ``eval_steps`` steps (sums of per-step metrics)."""
     m = config.eval_envs
-    e_chunk = cpu_step_chunk(getattr(eval_env.unwrapped, "nv", None), m, config.num_seeds)
-    e_chunk = e_chunk if on_cpu and num_devices == 1 else None
+    e_chunk = env_chunk(eval_env, m)
     eval_step, eval_reset = batched(eval_env.step, e_chunk), batched(eval_env.reset, e_chunk)
 
     def one_seed(agent_state, key):
