@@ -531,25 +531,26 @@ def returns_at_steps(
   seed; None where a part stopped before it."""
   out = {}
   for r in rows:
-    parts = [p for p in done.values() if p["row"] == r["row"] and p["curve"]]
-    if not parts:
+    curves = [  # (env steps per logged epoch, returns (epochs, seeds)) of each of the row's parts
+      (
+        np.array([c["env_steps"] for c in p["curve"]]),
+        np.array([[np.nan if v is None else v for v in c["episode_return"]] for c in p["curve"]]),
+      )
+      for p in done.values()
+      if p["row"] == r["row"] and p["curve"]
+    ]
+    if not curves:
       continue
     values = []
     for m in milestones:
-      per_seed = []
-      for p in parts:
-        steps = np.array([c["env_steps"] for c in p["curve"]])
-        if steps[-1] < m:
-          break
-        i = int(np.searchsorted(steps, m))
-        ret = np.array(
-          [[np.nan if v is None else v for v in c["episode_return"]] for c in p["curve"]], float
-        )
-        per_seed += list(np.nanmean(ret[max(0, i - window + 1) : i + 1], axis=0))
-      else:
-        values.append((float(np.mean(per_seed)), float(np.std(per_seed))))
+      if any(steps[-1] < m for steps, _ in curves):
+        values.append(None)
         continue
-      values.append(None)
+      per_seed = []
+      for steps, ret in curves:
+        i = int(np.searchsorted(steps, m))
+        per_seed += list(np.nanmean(ret[max(0, i - window + 1) : i + 1].astype(float), axis=0))
+      values.append((float(np.mean(per_seed)), float(np.std(per_seed))))
     out[r["label"]] = values
   return out
 
