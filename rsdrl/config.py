@@ -69,7 +69,11 @@ class Config:
   # Budget and loop shape.
   total_steps: Optional[int] = _key(None, "budget: env transitions over all envs (one seed)", "pos")
   total_episodes: Optional[int] = _key(
-    None, "also stop at the first epoch end where every seed has finished this many episodes", "pos"
+    None,
+    "budget in finished episodes per seed: a seed that has finished this many keeps its agent "
+    "as it was then (no more updates), and training stops at the first epoch end where every "
+    "seed has",
+    "pos",
   )
   num_envs: Optional[int] = _key(None, "parallel envs per seed, over all devices", "pos")
   steps_per_epoch: Optional[int] = _key(

@@ -349,8 +349,18 @@ def make_train(
       seeds, it = carry
       seeds, stats = jax.vmap(env_step, in_axes=(0, None))(seeds, it)
       learn = it >= state.learn_from
-      seeds, losses = jax.lax.cond(learn, vupdates, skip, seeds)
-      return (seeds, it + 1), (stats, losses, learn)
+      updated, losses = jax.lax.cond(learn, vupdates, skip, seeds)
+      if config.total_episodes:
+        # A seed that has finished its episode budget keeps its agent as it was then, while the
+        # slowest seed finishes: every seed is scored on the data of its own budget.
+        keep = seeds.episodes >= config.total_episodes  # (num_seeds,)
+        agent = jax.tree.map(
+          lambda old, new: jnp.where(keep.reshape((-1,) + (1,) * (new.ndim - 1)), old, new),
+          seeds.agent,
+          updated.agent,
+        )
+        updated = updated.replace(agent=agent)
+      return (updated, it + 1), (stats, losses, learn)
 
     (seeds, it), ((sums, counts), losses, learned) = jax.lax.scan(
       body, (state.seeds, state.iteration), None, length=sizes.chunk_steps

@@ -72,18 +72,35 @@ def test_learns_probe_optimum(algo, tiny_config, probe, optimum):
 
 
 def test_learning_starts_seeds_and_trace_count(tiny_config, probe):
-  """No gradient step before learning_starts; two seeds under vmap; the epoch traces once."""
+  """No gradient step before learning_starts; two seeds under vmap; a seed that has finished its
+  episode budget keeps its agent while the other learns on; the epoch traces once."""
+  budget = 10**6  # never reached by counting: seed 0 is put past it by hand below
   config = tiny_config(
-    algo="ddpg", num_seeds=2, steps_per_epoch=10, learning_starts=16 * 15, total_steps=16 * 40
+    algo="ddpg",
+    num_seeds=2,
+    steps_per_epoch=10,
+    learning_starts=16 * 15,
+    total_steps=16 * 40,
+    total_episodes=budget,
   )
   trainer = train.make_train(config, probe("sensor"))
   state = trainer.init(jax.random.PRNGKey(0))
+  initial = jax.device_get(state.seeds.agent)
+  episodes = jax.device_put(jnp.array([budget, 0], jnp.int32), state.seeds.episodes.sharding)
+  state = state.replace(seeds=state.seeds.replace(episodes=episodes))
   grad_steps = []
   for _ in range(4):
     state, m = train.run_epoch(trainer, state)
     grad_steps.append(int(m["train/grad_steps_in_epoch"]))  # shared by the seeds
   assert grad_steps == [0, 5 * 2, 10 * 2, 10 * 2]
-  np.testing.assert_array_equal(state.seeds.agent.step, [50, 50])
+  np.testing.assert_array_equal(state.seeds.agent.step, [0, 50])
+  final = jax.device_get(state.seeds.agent)
+  for a, b in zip(jax.tree.leaves(initial), jax.tree.leaves(final)):
+    np.testing.assert_array_equal(a[0], b[0])  # seed 0: its agent as it was at its budget
+  moved = [
+    not np.array_equal(a[1], b[1]) for a, b in zip(jax.tree.leaves(initial), jax.tree.leaves(final))
+  ]
+  assert sum(moved) > len(moved) // 2  # seed 1 learned (params, targets, optimiser moments)
   assert int(state.iteration) == 40
   np.testing.assert_array_equal(state.seeds.buffer.count, [40, 40])
   assert m["loss/critic"].shape == (2,)
