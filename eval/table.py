@@ -347,6 +347,8 @@ def run_part(
     "budget": {
       "episodes_per_seed": protocol["episodes"],
       "stop": "total_episodes" if by_episodes else "total_steps",
+      # Since b3642bb: a seed past the budget keeps its agent while the slowest seed finishes.
+      "agent_kept_at_budget": by_episodes,
     },
     "trained": {
       "env_steps_per_seed": result["env_steps"],
@@ -458,6 +460,9 @@ def aggregate(protocol: dict, done: dict[str, dict]) -> list[dict]:
       entry["routes"] = int(sum(s["summary"]["routes"] for s in seeds))
       entry["failed"] = int(sum(s["summary"]["failed"] for s in seeds))
       entry["episodes_per_seed"] = [p["trained"]["episodes_per_seed"] for p in payloads]
+      entry["agent_kept_at_budget"] = [
+        bool(p["budget"].get("agent_kept_at_budget")) for p in payloads
+      ]
       entry["complete"] = all(p["complete"] for p in payloads)
       entry["devices"] = sorted({p["device"] for p in payloads})
       entry["commits"] = sorted({p["commit"] for p in payloads})
@@ -495,7 +500,8 @@ def markdown(protocol: dict, rows: list[dict]) -> str:
       return f"| {r['label']} | {paper} | not run |" + " |" * 8
     spread = " / ".join(_pm(r[k]) for k in ("rmse_min", "rmse_max", "rmse_std"))
     mark = "" if r["complete"] else " (incomplete: stopped before the budget)"
-    episodes = ", ".join(f"{e:.0f}" for e in r["episodes_per_seed"])
+    kept = r.get("agent_kept_at_budget") or [False] * len(r["episodes_per_seed"])
+    episodes = ", ".join(f"{e:.0f}" + "*" * k for e, k in zip(r["episodes_per_seed"], kept))
     return (
       f"| {r['label']}{mark} | {paper} | {_pm(r['rmse_mean'])} | {_pm(r['step_abs_min'])} | "
       f"{_pm(r['step_abs_max'])} | {_pm(r['step_abs_std'])} | {spread} | "
@@ -514,6 +520,9 @@ def markdown(protocol: dict, rows: list[dict]) -> str:
     "",
     f"Budget: {protocol['episodes']} episodes per seed. Devices: {', '.join(devices) or '-'}. "
     f"Commits: {', '.join(commits) or '-'}. Raw numbers: table1.json and parts/*.json.",
+    "Episodes per seed are those its envs finished; vmapped seeds run until the slowest has "
+    "the budget. *: the seed's agent was kept as it was at the budget (no updates after it); "
+    "unmarked: it learned on to the episodes shown.",
   ]
   return "\n".join(lines) + "\n"
 
