@@ -66,8 +66,13 @@ PROTOCOLS: dict[str, dict] = {
       # buffer does not travel). At one per 32 a seed is about 66k updates (about 3 min).
       # SAC fusion reached every held-out goal from 7.3k updates in the time-to-agent bench
       # (docs/results/bench_gpu_time_to_agent.json), so 66k is not starved.
-      "num_envs": 64,
-      "updates_per_step": 2,
+      # 256 envs x 8 updates (the same one per 32) since commit 3cd5745: at 64 x 2, one seed
+      # of SAC fusion ran 2,290 env steps/s on an H100 (two parts side by side) and stopped at
+      # 1.05M of its ~2.1M env steps in 460 s. At 64 envs the MJX step is latency-bound (the
+      # H200 steps 16,384 envs in 10.5 ms), so 4x the envs per vectorised step cost about the
+      # same per step, and the loop's time goes to the updates.
+      "num_envs": 256,
+      "updates_per_step": 8,
       "batch_size": 256,
       "steps_per_epoch": 50,
       "learning_starts": 5_000,
