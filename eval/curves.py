@@ -19,7 +19,14 @@ import numpy as np
 
 
 def read_metrics(path: Path) -> list[dict]:
-  return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+  """The rows of a metrics.jsonl, with ``train/metres_per_step`` (the mean speed of the epoch's
+  finished training episodes: distance over length) where both are logged."""
+  rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+  for r in rows:
+    dist, length = r.get("train/distance"), r.get("train/episode_length")
+    if isinstance(dist, (int, float)) and isinstance(length, (int, float)) and length > 0:
+      r["train/metres_per_step"] = dist / length
+  return rows
 
 
 def seed_curves(episodes, returns, grid: np.ndarray) -> np.ndarray:

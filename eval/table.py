@@ -458,6 +458,13 @@ def aggregate(protocol: dict, done: dict[str, dict]) -> list[dict]:
         v = np.array([s["summary"][k] for s in seeds], np.float64)
         entry[k] = {"mean": float(v.mean()), "std": float(v.std()), "per_seed": v.tolist()}
       entry["routes"] = int(sum(s["summary"]["routes"] for s in seeds))
+      # Held-out control steps per route: the same routes for every row, so fewer is faster.
+      v = np.array([s["summary"]["steps"] / s["summary"]["routes"] for s in seeds], np.float64)
+      entry["steps_per_route"] = {
+        "mean": float(v.mean()),
+        "std": float(v.std()),
+        "per_seed": v.tolist(),
+      }
       entry["failed"] = int(sum(s["summary"]["failed"] for s in seeds))
       entry["episodes_per_seed"] = [p["trained"]["episodes_per_seed"] for p in payloads]
       entry["agent_kept_at_budget"] = [
@@ -479,8 +486,8 @@ def _pm(stat: dict | None, scale: float = 1.0, digits: int = 3) -> str:
 def markdown(protocol: dict, rows: list[dict]) -> str:
   head = (
     "| Method | Paper mean / min / max / std [m] | RMSE mean [m] | Min [m] | Max [m] | std [m] "
-    "| RMSE across routes: min / max / std [m] | Failed routes | Route completion | Seeds "
-    "| Episodes per seed |"
+    "| RMSE across routes: min / max / std [m] | Failed routes | Route completion "
+    "| Steps per route | Seeds | Episodes per seed |"
   )
   lines = [
     f"# Table I under the `{protocol['name']}` protocol",
@@ -488,16 +495,18 @@ def markdown(protocol: dict, rows: list[dict]) -> str:
     "Ours: mean ± std over seeds. RMSE mean: the per-route RMSE of the lateral error, averaged "
     f"over the {protocol['eval']['routes']} held-out routes. Min, Max, std: of the absolute "
     "lateral error per step, pooled over the routes (the paper's columns). Failed routes "
-    "(no goal) are counted over all seeds and keep their driven steps in every statistic.",
+    "(no goal) are counted over all seeds and keep their driven steps in every statistic. "
+    "Steps per route: held-out control steps per route, the same routes for every row (fewer "
+    "is faster; the reward pays speed, and a faster car has a larger lateral error).",
     "",
     head,
-    "|" + "---|" * 11,
+    "|" + "---|" * 12,
   ]
 
   def line(r):
     paper = " / ".join(f"{v:.3f}" for v in r["paper"]) if r["paper"] else "-"
     if not r["seeds"]:
-      return f"| {r['label']} | {paper} | not run |" + " |" * 8
+      return f"| {r['label']} | {paper} | not run |" + " |" * 9
     spread = " / ".join(_pm(r[k]) for k in ("rmse_min", "rmse_max", "rmse_std"))
     mark = "" if r["complete"] else " (incomplete: stopped before the budget)"
     kept = r.get("agent_kept_at_budget") or [False] * len(r["episodes_per_seed"])
@@ -505,14 +514,15 @@ def markdown(protocol: dict, rows: list[dict]) -> str:
     return (
       f"| {r['label']}{mark} | {paper} | {_pm(r['rmse_mean'])} | {_pm(r['step_abs_min'])} | "
       f"{_pm(r['step_abs_max'])} | {_pm(r['step_abs_std'])} | {spread} | "
-      f"{r['failed']} / {r['routes']} | {_pm(r['route_completion'], 100, 1)}% | {r['seeds']} | "
+      f"{r['failed']} / {r['routes']} | {_pm(r['route_completion'], 100, 1)}% | "
+      f"{_pm(r.get('steps_per_route'), digits=0)} | {r['seeds']} | "
       f"{episodes} |"
     )
 
   lines += [line(r) for r in rows if r["main"]]
   extra = [r for r in rows if not r["main"] and r["seeds"]]
   if extra:
-    lines += ["", "Extra rows (ours, not in the paper):", "", head, "|" + "---|" * 11]
+    lines += ["", "Extra rows (ours, not in the paper):", "", head, "|" + "---|" * 12]
     lines += [line(r) for r in extra]
   devices = sorted({d for r in rows for d in r.get("devices", [])})
   commits = sorted({c for r in rows for c in r.get("commits", [])})
