@@ -59,10 +59,11 @@ PAPER_PROTOCOL = {
   # 9392fff, docs/results/table1_gpu_partial/): 5,780 env steps/s over the 3 seeds, i.e. 33 ms
   # per loop step of 192 envs and 2 updates, so about 15 ms per vmapped 3-seed conv update
   # against 2.6 ms for one seed (bench_gpu_sac_32px_protocol.json): a 3-seed part needs about
-  # 18 minutes, one seed about 6.
+  # 18 minutes. One seed at 256 envs x 8 updates (commit d649482): 305 s of training and 51 s
+  # of scoring for SAC fusion on an H100 (docs/results/table1/parts/sac-fusion.s0.json).
   "seeds_per_part": {"sensor": 3, "image": 1, "fusion": 1},
   # A part starts only with at least this many seconds of `--time-limit` left: a one-seed image
-  # part is estimated at about 6 minutes on an H100, and one started with less time only ends
+  # part takes about 6 minutes on an H100 (above), and one started with less time only ends
   # incomplete (and a part cannot resume). The tiny protocol keeps the default of 60.
   "min_part_s": 420,
   # The protocol's training and env keys live in rsdrl/presets.py (`--protocol paper`).
