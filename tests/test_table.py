@@ -175,6 +175,11 @@ def test_small_table_end_to_end(tmp_path):
   assert "SAC Sensor-based" in md and "0.526" in md and "not run" in md
   row = next(r for r in rows if r["row"] == "sac-sensor")
   assert row["seeds"] == 2 and row["routes"] == 8
+  per_route = [seed["summary"]["steps"] / 4 for seed in part["eval"]]
+  assert row["steps_per_route"]["per_seed"] == pytest.approx(per_route)
+  assert row["steps_per_route"]["mean"] == pytest.approx(np.mean(per_route))
+  kept = part["budget"]["stop"] == "total_episodes"
+  assert part["budget"]["agent_kept_at_budget"] == kept and row["agent_kept_at_budget"] == [kept]
   # A done part is not run again.
   logs.clear()
   table.run_table(table.SMALL_PROTOCOL, out, runs, only=["sac-sensor"], log=logs.append)
