@@ -350,6 +350,7 @@ def make_train(
       seeds, stats = jax.vmap(env_step, in_axes=(0, None))(seeds, it)
       learn = it >= state.learn_from
       updated, losses = jax.lax.cond(learn, vupdates, skip, seeds)
+      applied = jnp.broadcast_to(learn, seeds.episodes.shape).astype(jnp.float32)
       if config.total_episodes:
         # A seed that has finished its episode budget keeps its agent as it was then, while the
         # slowest seed finishes: every seed is scored on the data of its own budget.
@@ -360,16 +361,19 @@ def make_train(
           updated.agent,
         )
         updated = updated.replace(agent=agent)
-      return (updated, it + 1), (stats, losses, learn)
+        applied = applied * (1.0 - keep)
+      return (updated, it + 1), (stats, losses, learn, applied)
 
-    (seeds, it), ((sums, counts), losses, learned) = jax.lax.scan(
+    (seeds, it), ((sums, counts), losses, learned, applied) = jax.lax.scan(
       body, (state.seeds, state.iteration), None, length=sizes.chunk_steps
     )
     out = {
       "episode_sums": jax.tree.map(lambda v: v.sum(0), sums),  # (num_seeds,) each
       "episodes": counts.sum(0),  # (num_seeds,)
-      "loss_sums": {k: (v * learned[:, None]).sum(0) for k, v in losses.items()},
-      "learned": learned.sum(),  # () iterations with gradient steps
+      # Losses of the updates each seed kept (not those a seed past its budget discards).
+      "loss_sums": {k: (v * applied).sum(0) for k, v in losses.items()},
+      "applied": applied.sum(0),  # (num_seeds,) iterations whose updates the seed kept
+      "learned": learned.sum(),  # () iterations with gradient steps computed
     }
     return TrainState(seeds, it, state.learn_from), out
 
@@ -428,8 +432,10 @@ def epoch_metrics(chunks: list[dict], updates_per_step: int) -> dict:
   metrics = {f"train/{k}": v / np.maximum(count, 1.0) for k, v in total["episode_sums"].items()}
   metrics["train/episodes_in_epoch"] = count
   n_learned = total["learned"]
-  metrics.update({k: v / np.maximum(n_learned, 1) for k, v in total["loss_sums"].items()})
-  metrics["train/grad_steps_in_epoch"] = n_learned * updates_per_step
+  n_applied = total.get("applied", n_learned)  # a partial epoch saved before "applied" existed
+  metrics.update({k: v / np.maximum(n_applied, 1) for k, v in total["loss_sums"].items()})
+  metrics["train/grad_steps_in_epoch"] = n_learned * updates_per_step  # computed (throughput)
+  metrics["train/grad_steps_kept_in_epoch"] = n_applied * updates_per_step  # (num_seeds,)
   return metrics
 
 

@@ -93,6 +93,7 @@ def test_learning_starts_seeds_and_trace_count(tiny_config, probe):
     state, m = train.run_epoch(trainer, state)
     grad_steps.append(int(m["train/grad_steps_in_epoch"]))  # shared by the seeds
   assert grad_steps == [0, 5 * 2, 10 * 2, 10 * 2]
+  np.testing.assert_array_equal(m["train/grad_steps_kept_in_epoch"], [0, 10 * 2])
   np.testing.assert_array_equal(state.seeds.agent.step, [0, 50])
   final = jax.device_get(state.seeds.agent)
   for a, b in zip(jax.tree.leaves(initial), jax.tree.leaves(final)):
