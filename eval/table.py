@@ -441,6 +441,11 @@ STAT_KEYS = (
 )
 
 
+def _over_seeds(values) -> dict:
+  v = np.asarray(values, np.float64)
+  return {"mean": float(v.mean()), "std": float(v.std()), "per_seed": v.tolist()}
+
+
 def aggregate(protocol: dict, done: dict[str, dict]) -> list[dict]:
   """One entry per row: mean and std over seeds of each statistic, failures summed."""
   rows = []
@@ -456,16 +461,12 @@ def aggregate(protocol: dict, done: dict[str, dict]) -> list[dict]:
     }
     if seeds:
       for k in STAT_KEYS:
-        v = np.array([s["summary"][k] for s in seeds], np.float64)
-        entry[k] = {"mean": float(v.mean()), "std": float(v.std()), "per_seed": v.tolist()}
+        entry[k] = _over_seeds([s["summary"][k] for s in seeds])
       entry["routes"] = int(sum(s["summary"]["routes"] for s in seeds))
       # Held-out control steps per route: the same routes for every row, so fewer is faster.
-      v = np.array([s["summary"]["steps"] / s["summary"]["routes"] for s in seeds], np.float64)
-      entry["steps_per_route"] = {
-        "mean": float(v.mean()),
-        "std": float(v.std()),
-        "per_seed": v.tolist(),
-      }
+      entry["steps_per_route"] = _over_seeds(
+        [s["summary"]["steps"] / s["summary"]["routes"] for s in seeds]
+      )
       entry["failed"] = int(sum(s["summary"]["failed"] for s in seeds))
       entry["episodes_per_seed"] = [p["trained"]["episodes_per_seed"] for p in payloads]
       entry["agent_kept_at_budget"] = [
