@@ -138,6 +138,24 @@ def _write_probe(run_dir: Path) -> None:
     raise RunError(f"cannot write to run folder {run_dir}: {e.strerror or e}") from None
 
 
+def _check_episode_budget(config: Config, meta: dict, episodes: np.ndarray) -> None:
+  """Refuses a resume whose ``total_episodes`` is below what a seed has already trained past: its
+  agent was not kept at the new budget and cannot be taken back to it."""
+  budget = config.total_episodes
+  before = Config.from_dict(meta["config"]).total_episodes
+  if not budget or (before and budget >= before):
+    return
+  past = [i for i, n in enumerate(episodes.tolist()) if n > budget]
+  if past:
+    raise RunError(
+      f"total_episodes={budget} is below the {int(episodes.max())} episodes that seed(s) "
+      f"{past} of this checkpoint already trained through (its budget was "
+      f"{before or 'none'}); a seed cannot be taken back to an earlier budget. Resume with "
+      + (f"total_episodes >= {before}" if before else "no total_episodes")
+      + ", or train a new run"
+    )
+
+
 def run(
   config: Config,
   env,
@@ -169,8 +187,6 @@ def run(
     raise RunError(str(e)) from None
   sizes = trainer.sizes
   with_data = checkpoint.saves_data(config, sizes.replay_bytes)
-  if primary:
-    (run_dir / "config.json").write_text(json.dumps(config.to_dict(), indent=2))
 
   from tensorboardX import SummaryWriter
 
@@ -179,10 +195,17 @@ def run(
   last_saved = None
   if meta is not None:
     state, meta = checkpoint.restore(mngr, state, config, sizes, env, run_dir, log=log)
+    try:
+      _check_episode_budget(config, meta, np.asarray(state.seeds.episodes))
+    except RunError:
+      mngr.close()
+      raise
     last_saved = int(state.iteration) * sizes.num_envs
     log(f"resumed {run_dir} at env step {last_saved}")
   elif resume:
     log(f"{run_dir} has no checkpoint yet: starting from the beginning")
+  if primary:  # after the resume checks: a refused resume leaves the folder as it was
+    (run_dir / "config.json").write_text(json.dumps(config.to_dict(), indent=2))
   jsonl_path = run_dir / "metrics.jsonl"
   if primary:
     _truncate_jsonl(jsonl_path, last_saved or 0)

@@ -188,6 +188,13 @@ def test_short_run_outputs_resume_and_refusals(tmp_path, capsys):
   assert "already finished at env step 960" in capsys.readouterr().out
   assert (run / "perf.json").read_text() == before
 
+  # An episode budget below what the seeds already trained through is refused, and the folder
+  # (config.json included) is left as it was.
+  before = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
+  assert cli.main(["--run", str(run), "--resume", "--set", "total_episodes=1"]) == 1
+  assert "total_episodes=1 is below the" in capsys.readouterr().err
+  assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == before
+
   # Another algo on this checkpoint is refused, naming the difference.
   assert cli.main(["--run", str(run), "--resume", "--algo", "ddpg"]) == 1
   assert "algo: checkpoint 'sac' vs now 'ddpg'" in capsys.readouterr().err
