@@ -5,7 +5,8 @@
 
 Each case jits a `lax.scan` of `--steps` vectorised env steps (auto-reset on, as in training)
 and times it after a warm-up call. "physics" is the car's MJX step alone (the control period's
-physics substeps, no track logic, no observation); "sensor" and "fusion" are full env steps
+physics substeps, no track logic, no observation; "physics_obstacles" the same on
+CarTrackObstacles, the car and three obstacle boxes); "sensor" and "fusion" are full env steps
 (physics, track projection, reward, termination, auto-reset and the observation, with the
 64x64 RGB-D camera for fusion; "fusion_obstacles" on CarTrackObstacles: three obstacle boxes
 met in closed form, randomised weather with pixel noise; "fusion_obstacles_mjx_ray" the same
@@ -47,6 +48,7 @@ def _time(fn, *args, repeats: int = 3) -> float:
 _CASES = {
   # case: (env name, obs, extra overrides)
   "physics": ("CarTrack", "sensor", {}),
+  "physics_obstacles": ("CarTrackObstacles", "sensor", {}),
   "sensor": ("CarTrack", "sensor", {}),
   "fusion": ("CarTrack", "fusion", {}),
   "fusion_obstacles": ("CarTrackObstacles", "fusion", {}),
@@ -84,7 +86,7 @@ def bench_case(case: str, batch: int, steps: int, size: int) -> dict:
   state = jax.jit(vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), batch))
   action = jnp.tile(jnp.array([[0.2, 0.05]]), (batch, 1))
 
-  if case == "physics":
+  if case.startswith("physics"):
 
     def physics(d):
       return bare.physics_step(d, jnp.array([0.05, 0.05, 0.6, 0.6]))
@@ -157,6 +159,7 @@ def main(argv=None):
     choices=sorted(_CASES),
     default=[
       "physics",
+      "physics_obstacles",
       "sensor",
       "camera",
       "fusion",
@@ -180,12 +183,19 @@ def main(argv=None):
         flush=True,
       )
   physics = {r["batch"]: r["seconds"] for r in results if r["case"] == "physics"}
+  # The obstacle cases also against their own env's physics (three more boxes in contact), so
+  # that the camera's share of their cost can be told from the physics'.
+  own = {r["batch"]: r["seconds"] for r in results if r["case"] == "physics_obstacles"}
   for r in results:
     r["x_physics"] = r["seconds"] / physics[r["batch"]] if r["batch"] in physics else None
+    if _CASES[r["case"]][0] == "CarTrackObstacles" and r["batch"] in own:
+      r["x_physics_obstacles"] = r["seconds"] / own[r["batch"]]
   if physics:
     print(f"\ncost relative to physics at the same batch [{info['device']}]")
     for r in results:
-      print(f"{r['case']:24s} batch {r['batch']:6d}: {r['x_physics']:6.2f}x")
+      also = r.get("x_physics_obstacles")
+      own_text = f"  ({also:.2f}x CarTrackObstacles' physics)" if also else ""
+      print(f"{r['case']:24s} batch {r['batch']:6d}: {r['x_physics']:6.2f}x{own_text}")
   if args.out.endswith(".json"):
     path = args.out
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
