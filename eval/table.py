@@ -69,7 +69,12 @@ PAPER_PROTOCOL = {
   # The protocol's training and env keys live in rsdrl/presets.py (`--protocol paper`).
   "config": {
     **presets.PROTOCOLS["paper"]["config"],
-    "eval_every": 0,
+    # A diagnostic curve only, never a checkpoint choice (the final agent is scored): the
+    # deterministic policy on 32 fresh held-out layouts every 20 epochs (about 8 points over a
+    # 5000-episode seed), so that a late rise of the held-out error shows in metrics.jsonl as
+    # eval/lateral_rmse. Its own key stream: training is the same with it or without it.
+    "eval_every": 20,
+    "eval_envs": 32,
     "checkpoint_every": 0,
     "progress": False,
   },
