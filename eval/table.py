@@ -152,6 +152,11 @@ EXTRA_ROWS = (
   Row("ddpg", "sensor", (("sensor", "world"),), "world-frame sensor"),
   Row("sac", "sensor", (("sensor", "lookahead"),), "look-ahead sensor"),
   Row("sac", "fusion", (("camera_depth", True),), "RGB-D camera"),
+  # Diagnostic rows: a new procedural layout every training episode instead of the 64 training
+  # layouts (the held-out scoring is the same), to tell whether a row's held-out error comes
+  # from fitting the training layouts.
+  Row("sac", "fusion", (("layouts", "random"),), "a new training layout every episode"),
+  Row("sac", "sensor", (("layouts", "random"),), "a new training layout every episode"),
 )
 
 
