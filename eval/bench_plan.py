@@ -41,6 +41,15 @@ PARTS = {
     + ["--cases", "physics", "fusion", "fusion_obstacles", "fusion_obstacles_mjx_ray"],
     90,
   ),
+  # CarTrackObstacles' own physics beside its fusion step: the camera's share of the obstacle
+  # step, apart from the three boxes' contacts (x_physics_obstacles in the JSON).
+  "env_obstacles_physics": (
+    "bench_env_gpu_obstacles_physics.json",
+    "eval.bench_env",
+    ["--batch", "16384", "--steps", "50"]
+    + ["--cases", "physics", "physics_obstacles", "fusion", "fusion_obstacles"],
+    100,
+  ),
   "updates": (
     "bench_gpu_sac.json",
     "eval.bench",
@@ -92,7 +101,7 @@ def main(argv=None) -> int:
   if args.list:
     for name in PARTS:
       path = done(name, out)
-      print(f"{name:16s} {PARTS[name][0]:34s} ~{PARTS[name][3]:4d} s  {path or 'pending'}")
+      print(f"{name:22s} {PARTS[name][0]:38s} ~{PARTS[name][3]:4d} s  {path or 'pending'}")
     return 0
   start = time.perf_counter()
   failed = []
