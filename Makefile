@@ -44,10 +44,10 @@ train: $(STAMP)  ## train an agent: ALGO=sac|ddpg OBS=fusion|image|sensor SEED S
 	  $(foreach o,$(OVERRIDES),--set $(o))
 
 test: $(STAMP) format-check  ## the whole test suite (slow cases included), as CI runs it
-	$(PY) -m pytest -n 2 -q tests
+	$(PY) -m pytest -n 2 --dist loadfile -q tests
 
 test-fast: $(STAMP)  ## the test suite without the slow cases
-	$(PY) -m pytest -n 2 -q -m "not slow" tests
+	$(PY) -m pytest -n 2 --dist loadfile -q -m "not slow" tests
 
 format: $(STAMP)  ## apply the formatter (ruff format, settings in pyproject.toml)
 	$(VENV)/bin/ruff format .

@@ -76,3 +76,30 @@ def fusion_env():
     },
   )
   return env, jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step)), jax.jit(env.render)
+
+
+# ---- scheduling over the xdist workers (`make test`: -n 2 --dist loadfile) --------------------
+# Each file runs on one worker, so a module's fixtures (an env compiled once, a rollout) are
+# built once, not once per worker. Files go out longest first (their cold-cache times on the
+# 2-core CPU, serial: train_cli 167 s, brax 150 s, networks 95 s, ...), so that no long file is
+# left to run alone at the end while the other worker idles.
+LONGEST_FIRST = (
+  "test_train_cli.py",
+  "test_brax.py",
+  "test_networks.py",
+  "test_env_camera.py",
+  "test_learning.py",
+  "test_table.py",
+  "test_sharding.py",
+  "test_golden.py",
+  "test_agents.py",
+  "test_env_dynamics.py",
+  "test_env_registry.py",
+  "test_bench.py",
+  "test_env_tracks.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+  rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+  items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable within a file

@@ -76,7 +76,7 @@ def scenes():
   )
   ground = name2id(mujoco.mjtObj.mjOBJ_GEOM, "ground")
   keys = jax.random.split(jax.random.PRNGKey(0), NUM_SCENES)
-  d, origin, rotation = jax.vmap(lambda k: _scene(k, template, obstacle_geoms, size))(keys)
+  d, origin, rotation = jax.jit(jax.vmap(lambda k: _scene(k, template, obstacle_geoms, size)))(keys)
   # Scene 0: the camera inside obstacle 0 (a cast meets a box from inside at its exit).
   inside = origin[0] + jnp.array([0.3, -0.2, 0.1])
   d = d.replace(geom_xpos=d.geom_xpos.at[0, obstacle_geoms[0]].set(inside))
@@ -130,7 +130,7 @@ def test_closed_form_render_is_the_mjx_ray_render(scenes):
       return camera.render(d, origin, rotation, lookup, 4.0, weather, jax.random.PRNGKey(0))
 
     rgb, depth = jax.jit(jax.vmap(render))(scenes["data"], scenes["origin"], scenes["rotation"])
-    return jax.device_get(jax.vmap(camera.to_uint8)(rgb, depth))
+    return jax.device_get(jax.jit(jax.vmap(camera.to_uint8))(rgb, depth))
 
   closed = images(scenes["camera"]())
   ray = images(scenes["camera"](obstacles_with_mjx_ray=True))

@@ -83,11 +83,12 @@ def test_closed_form_ground_matches_mjx_ray_and_road_map_matches_search():
   base = {"obs": "fusion", "image_height": 16, "image_width": 16}
   env = envs.load("CarTrack", config_overrides=base)
   with_ray = envs.load("CarTrack", config_overrides={**base, "camera_ground_with_mjx_ray": True})
-  state = env.reset(jax.random.PRNGKey(0))
+  # Jitted: op by op, the reset and the casts compile each primitive on its own (20 s).
+  state = jax.jit(env.reset)(jax.random.PRNGKey(0))
   d = state.pipeline_state
-  origin, rot = env.camera_pose(d)
-  a_dist, a_geom = env.camera.depth_and_geom(d, origin, rot)
-  b_dist, b_geom = with_ray.camera.depth_and_geom(d, origin, rot)
+  origin, rot = jax.jit(env.camera_pose)(d)
+  a_dist, a_geom = jax.jit(env.camera.depth_and_geom)(d, origin, rot)
+  b_dist, b_geom = jax.jit(with_ray.camera.depth_and_geom)(d, origin, rot)
   np.testing.assert_array_equal(a_geom, b_geom)
   np.testing.assert_allclose(a_dist, b_dist, rtol=1e-5)
   # The precomputed road map gives the windowed search's lateral offset near the road.
@@ -96,8 +97,8 @@ def test_closed_form_ground_matches_mjx_ray_and_road_map_matches_search():
   pts = track.points[(idx + 8) % track.points.shape[0]] + 3.0 * jax.random.normal(
     jax.random.PRNGKey(1), (400, 2)
   )
-  lat_map, dash_map = track_lib.sample_road_map(env._road_map, layout, pts)
-  lat_search, arc = track_lib.road_field(track, pts, idx, 40, 4)
+  lat_map, dash_map = jax.jit(track_lib.sample_road_map)(env._road_map, layout, pts)
+  lat_search, arc = jax.jit(track_lib.road_field, static_argnums=(3, 4))(track, pts, idx, 40, 4)
   near = np.abs(np.asarray(lat_search)) < 5.0  # the map clips beyond 6 m (all grass)
   assert near.sum() > 200
   np.testing.assert_allclose(np.asarray(lat_map)[near], np.asarray(lat_search)[near], atol=0.02)

@@ -38,7 +38,7 @@ def test_layouts_curve_both_ways_and_are_drivable():
 
 def test_routes_and_obstacles_lie_on_the_road(sensor_env):
   env, reset, step = sensor_env
-  states = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(9), 32))
+  states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(9), 32))
   sensor = np.asarray(states.obs)
   np.testing.assert_allclose(sensor[:, 3], 0.0, atol=0.05)  # start on the centreline
   np.testing.assert_allclose(sensor[:, 4], 0.0, atol=0.05)  # aligned with the lane
@@ -49,9 +49,8 @@ def test_routes_and_obstacles_lie_on_the_road(sensor_env):
     hint = jax.vmap(lambda p: track_lib.nearest_index(track, p))(obstacles)
     return jax.vmap(lambda p, h: track_lib.project(track, p, h).lateral)(obstacles, hint)
 
-  lateral = np.abs(
-    np.asarray(jax.vmap(obstacle_offsets)(states.info["track"], states.info["obstacles"]))
-  )
+  offsets = jax.jit(jax.vmap(obstacle_offsets))  # one compile, not one per op
+  lateral = np.abs(np.asarray(offsets(states.info["track"], states.info["obstacles"])))
   assert np.all(lateral < env.config.lane_width / 2 + 0.2) and np.all(lateral > 1.0)
 
 
