@@ -65,6 +65,13 @@ def sensor_env():
 
 
 @pytest.fixture(scope="session")
+def training_sensor_env():
+  """The training-wrapped sensor env over a batch of 32: (env, reset(keys), step(state, a))."""
+  env = envs.wrap_for_training(envs.load("CarTrackObstacles", config_overrides={"obs": "sensor"}))
+  return env, jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
+
+
+@pytest.fixture(scope="session")
 def fusion_env():
   env = envs.load(
     "CarTrackObstacles",

@@ -135,28 +135,22 @@ def test_steering_left_turns_left(sensor_env):
   assert _yaw(right) < -0.2 and float(right.pipeline_state.qpos[1]) < -0.5
 
 
-@pytest.mark.slow
-def test_no_nan_over_thousands_of_random_steps():
-  env = envs.wrap_for_training(envs.load("CarTrackObstacles", config_overrides={"obs": "sensor"}))
+def test_no_nan_over_thousands_of_random_steps(training_sensor_env):
+  env, reset, step = training_sensor_env  # the step test_env_registry.py also runs
   batch, steps = 32, 1000  # 32k random steps
-
-  @jax.jit
-  def rollout(key):
-    state = jax.vmap(env.reset)(jax.random.split(key, batch))
-
-    def body(carry, k):
-      state, bad, episodes = carry
-      action = jax.random.uniform(k, (batch, 2), minval=-1.0, maxval=1.0)
-      state = jax.vmap(env.step)(state, action)
-      finite = jnp.all(jnp.isfinite(state.obs)) & jnp.all(jnp.isfinite(state.reward))
-      finite &= jnp.all(jnp.isfinite(state.pipeline_state.qpos))
-      return (state, bad | ~finite, episodes + state.done.sum()), None
-
-    (state, bad, episodes), _ = jax.lax.scan(
-      body, (state, False, 0.0), jax.random.split(key, steps)
+  state = reset(jax.random.split(jax.random.PRNGKey(0), batch))
+  actions = jax.random.uniform(jax.random.PRNGKey(1), (steps, batch, 2), minval=-1.0, maxval=1.0)
+  finite = jax.jit(
+    lambda s: (
+      jnp.all(jnp.isfinite(s.obs))
+      & jnp.all(jnp.isfinite(s.reward))
+      & jnp.all(jnp.isfinite(s.pipeline_state.qpos))
     )
-    return bad, episodes
-
-  bad, episodes = rollout(jax.random.PRNGKey(0))
-  assert not bool(bad)
+  )
+  bad, episodes = [], 0.0
+  for t in range(steps):
+    state = step(state, actions[t])
+    bad.append(~finite(state))
+    episodes = episodes + state.done.sum()
+  assert not bool(jnp.any(jnp.stack(bad)))
   assert float(episodes) > batch  # random driving ends episodes; auto-reset starts new ones
