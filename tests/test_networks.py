@@ -28,10 +28,10 @@ CONFIG = Config(block_channels=(4, 8), block_strides=(2, 2), hidden_sizes=(32, 3
 def test_encoder_feature_sizes(mode, size):
   obs = make_obs(mode)
   enc = networks.FusionEncoder(obs_mode=mode, block_channels=(4, 8), block_strides=(2, 2))
-  params = jax.jit(enc.init)(jax.random.PRNGKey(1), obs)
-  feats = jax.jit(enc.apply)(params, obs)
-  assert feats.shape == (B, size)
-  assert np.all(np.isfinite(feats))
+  # Shapes only: traced, not compiled (the values are checked by the tests below).
+  params = jax.eval_shape(enc.init, jax.random.PRNGKey(1), obs)
+  feats = jax.eval_shape(enc.apply, params, obs)
+  assert feats.shape == (B, size) and feats.dtype == jnp.float32
   branches = set(params["params"])
   assert branches == {"fusion": {"image", "sensor"}, "image": {"image"}, "sensor": {"sensor"}}[mode]
 
@@ -40,17 +40,17 @@ def test_encoder_feature_sizes(mode, size):
 def test_q_and_actor_input_sizes(mode, size):
   nets = networks.make_networks(mode, 2, CONFIG, actor_out_size=4, num_critics=2)
   obs = make_obs(mode)
-  cparams = jax.jit(nets.critic_init)(jax.random.PRNGKey(0), obs)
-  aparams = jax.jit(nets.actor_init)(jax.random.PRNGKey(1), obs)
+  cparams = jax.eval_shape(nets.critic_init, jax.random.PRNGKey(0), obs)  # shapes only
+  aparams = jax.eval_shape(nets.actor_init, jax.random.PRNGKey(1), obs)
   assert nets.feature_size == size
   for i in range(2):
     # Q-network input: features + 2 actions (118 in fusion mode).
     assert cparams["params"][f"heads_{i}"]["hidden_0"]["kernel"].shape == (size + 2, 32)
   actor_mlp = [v for k, v in aparams["params"].items() if k.startswith("MLP")][0]
   assert actor_mlp["hidden_0"]["kernel"].shape == (size, 32)
-  q = jax.jit(nets.critic_apply)(cparams, obs, jnp.zeros((B, 2)))
+  q = jax.eval_shape(nets.critic_apply, cparams, obs, jnp.zeros((B, 2)))
   assert q.shape == (B, 2)
-  assert jax.jit(nets.actor_apply)(aparams, cparams, obs).shape == (B, 4)
+  assert jax.eval_shape(nets.actor_apply, aparams, cparams, obs).shape == (B, 4)
   # Paper design: Q1, Q2 and the actor each have their own encoder.
   assert {"encoders_0", "encoders_1"} <= set(cparams["params"])
   assert any(k.startswith("FusionEncoder") for k in aparams["params"])
