@@ -135,6 +135,7 @@ def test_steering_left_turns_left(sensor_env):
   assert _yaw(right) < -0.2 and float(right.pipeline_state.qpos[1]) < -0.5
 
 
+@pytest.mark.slow  # 1000 steps from Python: about 18 s even with the step compiled
 def test_no_nan_over_thousands_of_random_steps(training_sensor_env):
   env, reset, step = training_sensor_env  # the step test_env_registry.py also runs
   batch, steps = 32, 1000  # 32k random steps

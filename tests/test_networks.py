@@ -28,10 +28,10 @@ CONFIG = Config(block_channels=(4, 8), block_strides=(2, 2), hidden_sizes=(32, 3
 def test_encoder_feature_sizes(mode, size):
   obs = make_obs(mode)
   enc = networks.FusionEncoder(obs_mode=mode, block_channels=(4, 8), block_strides=(2, 2))
-  # Shapes only: traced, not compiled (the values are checked by the tests below).
-  params = jax.eval_shape(enc.init, jax.random.PRNGKey(1), obs)
-  feats = jax.eval_shape(enc.apply, params, obs)
-  assert feats.shape == (B, size) and feats.dtype == jnp.float32
+  params = jax.jit(enc.init)(jax.random.PRNGKey(1), obs)
+  feats = jax.jit(enc.apply)(params, obs)
+  assert feats.shape == (B, size)
+  assert np.all(np.isfinite(feats))
   branches = set(params["params"])
   assert branches == {"fusion": {"image", "sensor"}, "image": {"image"}, "sensor": {"sensor"}}[mode]
 
