@@ -626,7 +626,7 @@ def plot_paths(rows: list[dict], done: dict[str, dict], path: Path) -> None:
       ax.set_aspect("equal", adjustable="datalim")
       end = "goal" if trace["goal_reached"] else "failed"
       ax.set_title(
-        f"{r['label']}: {kind} route {trace['route']}\nRMSE {trace['rmse']:.3f} m, {end}",
+        f"{r['label']}\n{kind} route {trace['route']}: RMSE {trace['rmse']:.3f} m, {end}",
         fontsize=8,
       )
       ax.tick_params(labelsize=7)
