@@ -3,8 +3,8 @@ convention (per-step increments that brax sums over an episode), and `envs.brax_
 
 The trainer tests call brax exactly as a user would, with nothing patched: `import envs`
 alone must make them work (see envs/brax_compat.py). Budgets are the smallest that run one
-training epoch and one evaluation; each trainer compiles the MJX step twice (its training
-epoch and its evaluator), which is most of their time on a CPU.
+training epoch (and, for SAC, one evaluation by brax's evaluator); the MJX step compiled into
+each training epoch and into the evaluator is most of their time on a CPU.
 """
 
 import functools
@@ -174,12 +174,18 @@ BRAX_EPISODE_LENGTH = 20  # brax's time limit; the env's own (1000) never comes 
 
 @pytest.mark.slow
 def test_brax_ppo_trains_on_cartrack():
+  """brax's PPO trains one epoch on CarTrack and returns a policy that acts on its observations.
+
+  brax's evaluator on our env (its metric sums) is checked once, in the SAC test below: the
+  evaluator is the same for both trainers, and compiling it again here cost about a third of
+  this test. `run_evals=False` makes brax report its training metrics instead.
+  """
   from brax.training.agents.ppo import networks as ppo_networks
   from brax.training.agents.ppo import train as ppo
 
   env = envs.load("CarTrack", config_overrides={"obs": "sensor"})
   reports = []
-  ppo.train(
+  make_policy, params, _ = ppo.train(
     env,
     num_timesteps=20,
     episode_length=BRAX_EPISODE_LENGTH,
@@ -188,18 +194,25 @@ def test_brax_ppo_trains_on_cartrack():
     num_minibatches=1,
     unroll_length=5,
     num_updates_per_batch=1,
-    num_evals=1,  # no evaluation before training: one evaluation, after one epoch
-    num_eval_envs=4,
+    num_evals=1,  # no report before training: one report, after one epoch
+    run_evals=False,
     network_factory=functools.partial(
       ppo_networks.make_ppo_networks,
       policy_hidden_layer_sizes=(8,),
       value_hidden_layer_sizes=(8,),
     ),
-    progress_fn=lambda step, metrics: reports.append(metrics),
+    progress_fn=lambda step, metrics: reports.append((step, metrics)),
     seed=0,
   )
-  assert reports
-  _check_brax_eval_metrics(reports[-1], BRAX_EPISODE_LENGTH)
+  assert len(reports) == 1 and reports[0][0] >= 20  # env steps trained
+  m = reports[0][1]
+  for k in ("total_loss", "policy_loss", "v_loss", "entropy_loss"):
+    assert np.isfinite(float(m[f"training/{k}"])), k
+  # The trained policy acts on CarTrack's sensor vector: 2 actions in brax's [-1, 1].
+  obs = jnp.linspace(-1.0, 1.0, envs.SENSOR_SIZE)[None]
+  action, _ = make_policy(params, deterministic=True)(obs, jax.random.PRNGKey(1))
+  assert action.shape == (1, env.action_size) == (1, 2)
+  assert np.all(np.isfinite(action)) and np.all(np.abs(action) <= 1.0)
 
 
 @pytest.mark.slow
