@@ -115,11 +115,14 @@ DIAGNOSTIC_KEYS = (
 )
 
 
-def plot_metric_panels(series: dict, keys, out: Path) -> None:
+def plot_metric_panels(series: dict, keys, out: Path, x_key: str = "env_steps") -> None:
   """One panel per key (a metric of metrics.jsonl) against env steps, one line per label.
 
   series: label -> rows of a metrics.jsonl; rows without a key are skipped in its panel (the
-  periodic evaluations are logged every few epochs only)."""
+  periodic evaluations are logged every few epochs only). With another `x_key` (for example
+  eval/episode_length) each key is drawn against that metric instead, its points joined in
+  training order from an open marker (the first) to a filled one (the last): where a row moves
+  along the x axis as it trains, the panel compares rows at equal x."""
   import matplotlib
 
   matplotlib.use("Agg")
@@ -130,12 +133,19 @@ def plot_metric_panels(series: dict, keys, out: Path) -> None:
   fig, axes = plt.subplots(rows_n, cols, figsize=(4.6 * cols, 3.2 * rows_n), squeeze=False)
   for ax, key in zip(axes.flat, keys):
     for i, (label, rows) in enumerate(series.items()):
-      pts = [(r["env_steps"], r[key]) for r in rows if isinstance(r.get(key), (int, float))]
-      if pts:
-        x, y = np.asarray(pts, np.float64).T
+      num = lambda r, k: isinstance(r.get(k), (int, float))
+      pts = [(r[x_key], r[key]) for r in rows if num(r, key) and num(r, x_key)]
+      if not pts:
+        continue
+      x, y = np.asarray(pts, np.float64).T
+      if x_key == "env_steps":
         ax.plot(x / 1e6, y, color=f"C{i}", label=label, marker="o" if len(pts) < 30 else None)
+      else:
+        ax.plot(x, y, color=f"C{i}", label=label, marker=".", lw=0.8)
+        ax.plot(x[0], y[0], "o", mfc="none", color=f"C{i}")
+        ax.plot(x[-1], y[-1], "o", color=f"C{i}")
     ax.set_title(key, fontsize=9)
-    ax.set_xlabel("env steps [M]", fontsize=8)
+    ax.set_xlabel("env steps [M]" if x_key == "env_steps" else x_key, fontsize=8)
     ax.grid(alpha=0.3)
   for ax in list(axes.flat)[len(keys) :]:
     ax.axis("off")
@@ -155,6 +165,11 @@ def main(argv=None) -> int:
   p.add_argument("--label", action="append", default=[], help="label of each --metrics, in order")
   p.add_argument("--diagnostics", action="store_true", help="the SAC diagnostic panels")
   p.add_argument("--keys", nargs="+", default=None, help="metrics to plot (default: see --help)")
+  p.add_argument(
+    "--x",
+    default="env_steps",
+    help="the metric on the x axis (default env_steps; e.g. eval/episode_length: keys at equal speed)",
+  )
   p.add_argument("--out", default="docs/results/learning_curves.png")
   args = p.parse_args(argv)
   if len(args.label) > len(args.metrics):
@@ -174,7 +189,11 @@ def main(argv=None) -> int:
   if missing:
     p.error(f"no metrics file: {', '.join(missing)}")
   keys = args.keys or (DIAGNOSTIC_KEYS if args.diagnostics else CURVE_KEYS)
-  plot_metric_panels({label: read_metrics(path) for label, path in paths}, keys, args.out)
+  series = {label: read_metrics(path) for label, path in paths}
+  if not any(args.x in r for rows in series.values() for r in rows):
+    logged = sorted({k for rows in series.values() for r in rows for k in r})
+    p.error(f"--x {args.x}: no series logs it; logged metrics: {', '.join(logged)}")
+  plot_metric_panels(series, keys, args.out, args.x)
   print(f"wrote {args.out}")
   return 0
 

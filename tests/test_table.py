@@ -227,7 +227,12 @@ def test_curves_cli_plots_panels_and_refuses_bad_input(tmp_path, capsys):
   out = tmp_path / "diag.png"
   assert curves.main(["--diagnostics", "--run", str(run), "--out", str(out)]) == 0
   assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+  # Against another metric: only the rows that log both are drawn (here the one evaluation).
+  speed = tmp_path / "speed.png"
+  argv = ["--run", str(run), "--keys", "eval/lateral_rmse", "--x", "loss/critic"]
+  assert curves.main(argv + ["--out", str(speed)]) == 0 and speed.is_file()
   for argv, message in [
+    (["--run", str(run), "--x", "eval/episode_length"], "--x eval/episode_length: no series"),
     (["--metrics", str(tmp_path / "nope.jsonl")], "no metrics file"),
     (["--label", "a", "--label", "b", "--metrics", str(run / "metrics.jsonl")], "2 --label"),
     ([], "give at least one"),
