@@ -18,6 +18,10 @@ from pathlib import Path
 import numpy as np
 
 
+def _is_number(row: dict, key: str) -> bool:
+  return isinstance(row.get(key), (int, float))
+
+
 def read_metrics(path: Path) -> list[dict]:
   """The rows of a metrics.jsonl, with ``train/metres_per_step`` (the mean speed of the epoch's
   finished training episodes: distance over length) where both are logged."""
@@ -133,8 +137,7 @@ def plot_metric_panels(series: dict, keys, out: Path, x_key: str = "env_steps") 
   fig, axes = plt.subplots(rows_n, cols, figsize=(4.6 * cols, 3.2 * rows_n), squeeze=False)
   for ax, key in zip(axes.flat, keys):
     for i, (label, rows) in enumerate(series.items()):
-      num = lambda r, k: isinstance(r.get(k), (int, float))
-      pts = [(r[x_key], r[key]) for r in rows if num(r, key) and num(r, x_key)]
+      pts = [(r[x_key], r[key]) for r in rows if _is_number(r, key) and _is_number(r, x_key)]
       if not pts:
         continue
       x, y = np.asarray(pts, np.float64).T
@@ -158,6 +161,7 @@ def plot_metric_panels(series: dict, keys, out: Path, x_key: str = "env_steps") 
 
 def main(argv=None) -> int:
   import argparse
+  import sys
 
   p = argparse.ArgumentParser(prog="python -m eval.curves", description=__doc__)
   p.add_argument("--run", action="append", default=[], help="run folder (repeatable)")
@@ -168,7 +172,7 @@ def main(argv=None) -> int:
   p.add_argument(
     "--x",
     default="env_steps",
-    help="the metric on the x axis (default env_steps; e.g. eval/episode_length: keys at equal speed)",
+    help="the metric on the x axis (default env_steps; eval/episode_length: keys at equal speed)",
   )
   p.add_argument("--out", default="docs/results/learning_curves.png")
   args = p.parse_args(argv)
@@ -190,9 +194,15 @@ def main(argv=None) -> int:
     p.error(f"no metrics file: {', '.join(missing)}")
   keys = args.keys or (DIAGNOSTIC_KEYS if args.diagnostics else CURVE_KEYS)
   series = {label: read_metrics(path) for label, path in paths}
-  if not any(args.x in r for rows in series.values() for r in rows):
-    logged = sorted({k for rows in series.values() for r in rows for k in r})
-    p.error(f"--x {args.x}: no series logs it; logged metrics: {', '.join(logged)}")
+  if args.x != "env_steps":
+    lacking = [
+      label for label, rows in series.items() if not any(_is_number(r, args.x) for r in rows)
+    ]
+    if len(lacking) == len(series):
+      logged = sorted({k for rows in series.values() for r in rows for k in r if _is_number(r, k)})
+      p.error(f"--x {args.x}: no series logs it as a number; numeric metrics: {', '.join(logged)}")
+    if lacking:
+      print(f"--x {args.x}: not logged by {', '.join(lacking)}: left out", file=sys.stderr)
   plot_metric_panels(series, keys, args.out, args.x)
   print(f"wrote {args.out}")
   return 0

@@ -196,6 +196,7 @@ def test_brax_ppo_trains_on_cartrack():
     num_updates_per_batch=1,
     num_evals=1,  # no report before training: one report, after one epoch
     run_evals=False,
+    num_eval_envs=4,  # brax still builds its evaluator, and resets this many envs in it
     network_factory=functools.partial(
       ppo_networks.make_ppo_networks,
       policy_hidden_layer_sizes=(8,),
@@ -204,15 +205,16 @@ def test_brax_ppo_trains_on_cartrack():
     progress_fn=lambda step, metrics: reports.append((step, metrics)),
     seed=0,
   )
-  assert len(reports) == 1 and reports[0][0] >= 20  # env steps trained
+  assert len(reports) == 1 and reports[0][0] == 20  # env steps trained: 4 envs x 5 steps
   m = reports[0][1]
   for k in ("total_loss", "policy_loss", "v_loss", "entropy_loss"):
     assert np.isfinite(float(m[f"training/{k}"])), k
-  # The trained policy acts on CarTrack's sensor vector: 2 actions in brax's [-1, 1].
-  obs = jnp.linspace(-1.0, 1.0, envs.SENSOR_SIZE)[None]
+  # The trained policy acts on CarTrack's sensor vectors: 2 finite actions each, which depend
+  # on the observation.
+  obs = jnp.stack([jnp.linspace(-1.0, 1.0, envs.SENSOR_SIZE), jnp.zeros(envs.SENSOR_SIZE)])
   action, _ = make_policy(params, deterministic=True)(obs, jax.random.PRNGKey(1))
-  assert action.shape == (1, env.action_size) == (1, 2)
-  assert np.all(np.isfinite(action)) and np.all(np.abs(action) <= 1.0)
+  assert action.shape == (2, env.action_size) == (2, 2)
+  assert np.all(np.isfinite(action)) and not np.allclose(action[0], action[1])
 
 
 @pytest.mark.slow

@@ -233,6 +233,7 @@ def test_curves_cli_plots_panels_and_refuses_bad_input(tmp_path, capsys):
   assert curves.main(argv + ["--out", str(speed)]) == 0 and speed.is_file()
   for argv, message in [
     (["--run", str(run), "--x", "eval/episode_length"], "--x eval/episode_length: no series"),
+    (["--run", str(run), "--x", "loss/critic", "--x", "nope"], "numeric metrics: env_steps"),
     (["--metrics", str(tmp_path / "nope.jsonl")], "no metrics file"),
     (["--label", "a", "--label", "b", "--metrics", str(run / "metrics.jsonl")], "2 --label"),
     ([], "give at least one"),
