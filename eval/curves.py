@@ -22,6 +22,18 @@ def _is_number(row: dict, key: str) -> bool:
   return isinstance(row.get(key), (int, float))
 
 
+def _seed_band(rows: list[dict], key: str):
+  """(env_steps, min, max) over the seeds of `seeds/<key>` (vmapped seeds' own values), or None.
+
+  Seeds without a value at a row (null: no episode ended) are left out of that row's band."""
+  pts = []
+  for r in rows:
+    values = [v for v in r.get(f"seeds/{key}") or () if isinstance(v, (int, float))]
+    if len(values) > 1 and _is_number(r, "env_steps"):
+      pts.append((r["env_steps"], min(values), max(values)))
+  return np.asarray(pts, np.float64).T if pts else None
+
+
 def read_metrics(path: Path) -> list[dict]:
   """The rows of a metrics.jsonl, with ``train/metres_per_step`` (the mean speed of the epoch's
   finished training episodes: distance over length) where both are logged."""
@@ -120,7 +132,8 @@ DIAGNOSTIC_KEYS = (
 
 
 def plot_metric_panels(series: dict, keys, out: Path, x_key: str = "env_steps") -> None:
-  """One panel per key (a metric of metrics.jsonl) against env steps, one line per label.
+  """One panel per key (a metric of metrics.jsonl) against env steps, one line per label, with
+  the band from the lowest to the highest seed where the rows log per-seed values (`seeds/<key>`).
 
   series: label -> rows of a metrics.jsonl; rows without a key are skipped in its panel (the
   periodic evaluations are logged every few epochs only). With another `x_key` (for example
@@ -143,6 +156,9 @@ def plot_metric_panels(series: dict, keys, out: Path, x_key: str = "env_steps") 
       x, y = np.asarray(pts, np.float64).T
       if x_key == "env_steps":
         ax.plot(x / 1e6, y, color=f"C{i}", label=label, marker="o" if len(pts) < 30 else None)
+        band = _seed_band(rows, key)
+        if band is not None:
+          ax.fill_between(band[0] / 1e6, band[1], band[2], color=f"C{i}", alpha=0.2, lw=0)
       else:
         ax.plot(x, y, color=f"C{i}", label=label, marker=".", lw=0.8)
         ax.plot(x[0], y[0], "o", mfc="none", color=f"C{i}")

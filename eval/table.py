@@ -106,6 +106,10 @@ SMALL_PROTOCOL = {
     "block_channels": (4,),
     "block_strides": (2,),
     "image_features": 8,
+    # The held-out curve of the paper protocol, small: every 2 epochs, 2 episodes per seed.
+    "eval_every": 2,
+    "eval_envs": 2,
+    "eval_steps": 50,
   },
   "env": {**PAPER_PROTOCOL["env"], "image_height": 16, "image_width": 16, "episode_length": 50},
   "eval": {"routes": 4, "max_steps": 40},

@@ -315,6 +315,8 @@ def run(
           eval_key, k = jax.random.split(eval_key)
           evaluated = jax.device_get(trainer.evaluate(state, k))
           record.update({k_: _scalar(v) for k_, v in evaluated.items()})
+          if sizes.num_seeds > 1:  # per-seed values beside the mean (seed bands, spread)
+            record.update({f"seeds/{k_}": np.asarray(v).tolist() for k_, v in evaluated.items()})
         if (epoch_i + 1) % config.log_every == 0 or epoch_i + 1 == sizes.num_epochs:
           for k, v in record.items():
             if not k.startswith("seeds/"):

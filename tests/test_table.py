@@ -159,6 +159,14 @@ def test_small_table_end_to_end(tmp_path):
   assert part["seeds"] == [0, 1] and len(part["eval"]) == 2
   assert part["config"]["env_overrides"]["sensor"] == "route"
   assert part["curve"], "no reward curve rows"
+  # The held-out curve during training: the mean over the seeds, and each seed's own value.
+  logged = [json.loads(line) for line in (runs / "small/sac-sensor.s0-1/metrics.jsonl").open()]
+  evals = [r for r in logged if "eval/lateral_rmse" in r]
+  assert [r["epoch"] for r in evals] == [2, 4][: len(evals)] and evals
+  for r in evals:
+    per_seed = r["seeds/eval/lateral_rmse"]
+    assert len(per_seed) == 2 and r["eval/lateral_rmse"] == pytest.approx(np.mean(per_seed))
+    assert len(r["seeds/eval/episodes"]) == 2
   for seed in part["eval"]:
     s = seed["summary"]
     assert s["routes"] == 4 and s["goals"] + s["failed"] == 4
@@ -223,6 +231,13 @@ def test_curves_cli_plots_panels_and_refuses_bad_input(tmp_path, capsys):
     {"env_steps": 100 * i, "train/alpha": 1.0 / (i + 1), "loss/critic": float(i)} for i in range(3)
   ]
   rows[1]["eval/lateral_rmse"] = 0.1  # evaluations are logged every few epochs only
+  rows[1]["seeds/eval/lateral_rmse"] = [0.05, 0.15]
+  rows[2]["seeds/eval/lateral_rmse"] = [0.2, None]  # a seed with no value: no band there
+  rows[0]["seeds/loss/critic"] = [0.0, 1.0, 0.5]
+  steps, lo, hi = curves._seed_band(rows, "eval/lateral_rmse")
+  assert steps.tolist() == [100] and lo.tolist() == [0.05] and hi.tolist() == [0.15]
+  assert curves._seed_band(rows, "loss/critic")[2].tolist() == [1.0]
+  assert curves._seed_band(rows, "train/alpha") is None
   (run / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in rows) + "\n")
   out = tmp_path / "diag.png"
   assert curves.main(["--diagnostics", "--run", str(run), "--out", str(out)]) == 0
