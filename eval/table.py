@@ -23,6 +23,7 @@ The report, rewritten after every part from whatever is done:
   OUT/table1.json   the rows as numbers, with every part's device and commit
   OUT/rewards.png   smoothed return per episode against episodes (0..budget), seed bands
   OUT/paths.png     per row, the best and the worst held-out route: driven path over the ideal
+  OUT/speed_error.png  each seed's held-out RMSE against its held-out steps per route
 """
 
 from __future__ import annotations
@@ -641,8 +642,71 @@ def plot_paths(rows: list[dict], done: dict[str, dict], path: Path) -> None:
   plt.close(fig)
 
 
+def speed_error_points(rows: list[dict], done: dict[str, dict]) -> dict[str, list[tuple]]:
+  """Per row label, one (held-out steps per route, RMSE mean [m], failed routes, route
+  completion) per seed."""
+  points = {}
+  for r in rows:
+    for p in done.values():
+      if p["row"] != r["row"]:
+        continue
+      for seed in p["eval"]:
+        s = seed["summary"]
+        points.setdefault(r["label"], []).append(
+          (s["steps"] / s["routes"], s["rmse_mean"], s["failed"], s["route_completion"])
+        )
+  return points
+
+
+SPEED_ERROR_MIN_COMPLETION = 0.95  # the zoomed panel: seeds whose steps per route mean speed
+
+
+def plot_speed_error(points: dict[str, list[tuple]], path: Path) -> None:
+  """The held-out RMSE against held-out steps per route, one marker per seed (hollow: some
+  route failed): rows scored at different speeds sit at different points of the trade. Left:
+  every seed; right: the seeds that drove at least 95% of the routes' length, where fewer steps
+  per route means a faster car rather than an earlier crash."""
+  import matplotlib
+
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+
+  fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+  markers = "osD^v<>Ph*X"
+  for i, (label, pts) in enumerate(points.items()):
+    steps, rmse, failed, completion = np.asarray(pts, np.float64).T
+    colour, marker = f"C{i % 10}", markers[i % len(markers)]
+    for ax, keep in (
+      (axes[0], np.ones_like(steps, bool)),
+      (axes[1], completion >= SPEED_ERROR_MIN_COMPLETION),
+    ):
+      ok, bad = keep & (failed == 0), keep & (failed > 0)
+      ax.scatter(
+        steps[ok],
+        rmse[ok],
+        color=colour,
+        marker=marker,
+        s=30,
+        label=label if ax is axes[0] else None,
+      )
+      ax.scatter(steps[bad], rmse[bad], facecolors="none", edgecolors=colour, marker=marker, s=30)
+  axes[0].set_title("every seed's scored agent (hollow: at least one route failed)", fontsize=9)
+  axes[1].set_title(f"seeds with route completion >= {SPEED_ERROR_MIN_COMPLETION:.0%}", fontsize=9)
+  for ax in axes:
+    ax.set_xlabel("held-out control steps per route (fewer is faster)", fontsize=8)
+    ax.set_ylabel("held-out lateral RMSE, mean over routes [m]", fontsize=8)
+    ax.grid(alpha=0.3)
+    ax.tick_params(labelsize=7)
+  if points:
+    axes[0].legend(fontsize=6, loc="best")
+  fig.tight_layout()
+  fig.savefig(path, dpi=100)
+  plt.close(fig)
+
+
 def report(protocol: dict, out: Path, log=print) -> list[dict]:
-  """Rewrites table1.md, table1.json, rewards.png and paths.png from the done parts."""
+  """Rewrites table1.md, table1.json, rewards.png, paths.png and speed_error.png from the done
+  parts."""
   from eval import curves, evaluate
 
   out.mkdir(parents=True, exist_ok=True)
@@ -676,7 +740,11 @@ def report(protocol: dict, out: Path, log=print) -> list[dict]:
       ]
   curves.plot_episode_curves(series, out / "rewards.png", protocol["episodes"])
   plot_paths(rows, done, out / "paths.png")
-  log(f"wrote {out}/table1.md, table1.json, rewards.png, paths.png ({len(done)} parts done)")
+  plot_speed_error(speed_error_points(rows, done), out / "speed_error.png")
+  log(
+    f"wrote {out}/table1.md, table1.json, rewards.png, paths.png, speed_error.png "
+    f"({len(done)} parts done)"
+  )
   return rows
 
 

@@ -152,6 +152,7 @@ def test_small_table_end_to_end(tmp_path):
     "table1.json",
     "rewards.png",
     "paths.png",
+    "speed_error.png",
     "parts/sac-sensor.s0-1.json",
   ):
     assert (out / name).is_file(), name
@@ -185,6 +186,9 @@ def test_small_table_end_to_end(tmp_path):
   assert row["seeds"] == 2 and row["routes"] == 8
   per_route = [seed["summary"]["steps"] / 4 for seed in part["eval"]]
   assert row["steps_per_route"]["per_seed"] == pytest.approx(per_route)
+  points = table.speed_error_points(rows, table.load_parts(out))["SAC Sensor-based"]
+  expected = [(n, seed["summary"]["rmse_mean"]) for n, seed in zip(per_route, part["eval"])]
+  np.testing.assert_allclose([p[:2] for p in points], expected)
   assert row["steps_per_route"]["mean"] == pytest.approx(np.mean(per_route))
   kept = part["budget"]["stop"] == "total_episodes"
   assert part["budget"]["agent_kept_at_budget"] == kept and row["agent_kept_at_budget"] == [kept]
