@@ -25,13 +25,18 @@ def _is_number(row: dict, key: str) -> bool:
 def _seed_band(rows: list[dict], key: str):
   """(env_steps, min, max) over the seeds of `seeds/<key>` (vmapped seeds' own values), or None.
 
-  Seeds without a value at a row (null: no episode ended) are left out of that row's band."""
+  Seeds without a value at a row (null: no episode ended) are left out of that row's band; a
+  row with fewer than two values is a gap in it (NaN), not a bridge."""
   pts = []
   for r in rows:
-    values = [v for v in r.get(f"seeds/{key}") or () if isinstance(v, (int, float))]
-    if len(values) > 1 and _is_number(r, "env_steps"):
-      pts.append((r["env_steps"], min(values), max(values)))
-  return np.asarray(pts, np.float64).T if pts else None
+    if f"seeds/{key}" not in r or not _is_number(r, "env_steps"):
+      continue
+    values = [v for v in r[f"seeds/{key}"] or () if isinstance(v, (int, float))]
+    lo_hi = (min(values), max(values)) if len(values) > 1 else (np.nan, np.nan)  # a gap
+    pts.append((r["env_steps"], *lo_hi))
+  if not any(np.isfinite(p[1]) for p in pts):
+    return None
+  return np.asarray(pts, np.float64).T
 
 
 def read_metrics(path: Path) -> list[dict]:

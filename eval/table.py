@@ -107,8 +107,8 @@ SMALL_PROTOCOL = {
     "block_channels": (4,),
     "block_strides": (2,),
     "image_features": 8,
-    # The held-out curve of the paper protocol, small: every 2 epochs, 2 episodes per seed.
-    "eval_every": 2,
+    # The held-out curve of the paper protocol, small: every epoch, 2 episodes per seed.
+    "eval_every": 1,
     "eval_envs": 2,
     "eval_steps": 50,
   },

@@ -96,6 +96,25 @@ def _scalar(v) -> float:
   return float(np.mean(v))
 
 
+def eval_record(evaluated: dict) -> dict:
+  """The metrics.jsonl entries of one held-out evaluation: (num_seeds,) arrays -> the mean over
+  the seeds and, with several seeds, each seed's value under `seeds/` (null for a seed none of
+  whose evaluation episodes ended, whose zeros would otherwise pull the mean and the band down).
+  """
+  num = np.asarray(next(iter(evaluated.values()))).size
+  ended = np.asarray(evaluated.get("eval/episodes", np.ones(num))).reshape(-1) > 0
+  record = {}
+  for k, v in evaluated.items():
+    v = np.asarray(v).reshape(-1)
+    keep = ended if ended.any() and k != "eval/episodes" else np.ones_like(ended)
+    record[k] = float(np.mean(v[keep]))
+    if v.size > 1:  # per-seed values beside the mean (seed bands, spread)
+      record[f"seeds/{k}"] = [
+        float(x) if e or k == "eval/episodes" else None for x, e in zip(v, ended)
+      ]
+  return record
+
+
 def _truncate_jsonl(path: Path, env_steps: int) -> None:
   """Keeps the records up to ``env_steps`` (a resume replays what came after)."""
   if not path.exists():
@@ -313,10 +332,7 @@ def run(
         enough = bool(config.total_episodes) and per_seed_episodes.min() >= config.total_episodes
         if config.eval_every and (epoch_i + 1) % config.eval_every == 0:
           eval_key, k = jax.random.split(eval_key)
-          evaluated = jax.device_get(trainer.evaluate(state, k))
-          record.update({k_: _scalar(v) for k_, v in evaluated.items()})
-          if sizes.num_seeds > 1:  # per-seed values beside the mean (seed bands, spread)
-            record.update({f"seeds/{k_}": np.asarray(v).tolist() for k_, v in evaluated.items()})
+          record.update(eval_record(jax.device_get(trainer.evaluate(state, k))))
         if (epoch_i + 1) % config.log_every == 0 or epoch_i + 1 == sizes.num_epochs:
           for k, v in record.items():
             if not k.startswith("seeds/"):

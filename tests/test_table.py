@@ -163,11 +163,11 @@ def test_small_table_end_to_end(tmp_path):
   # The held-out curve during training: the mean over the seeds, and each seed's own value.
   logged = [json.loads(line) for line in (runs / "small/sac-sensor.s0-1/metrics.jsonl").open()]
   evals = [r for r in logged if "eval/lateral_rmse" in r]
-  assert [r["epoch"] for r in evals] == [2, 4][: len(evals)] and evals
+  assert evals and [r["epoch"] for r in evals] == [r["epoch"] for r in logged]  # every epoch
   for r in evals:
+    assert r["seeds/eval/episodes"] == [2.0, 2.0]  # 2 envs per seed, episodes end in 50 steps
     per_seed = r["seeds/eval/lateral_rmse"]
-    assert len(per_seed) == 2 and r["eval/lateral_rmse"] == pytest.approx(np.mean(per_seed))
-    assert len(r["seeds/eval/episodes"]) == 2
+    assert np.all(np.isfinite(per_seed)) and per_seed[0] != per_seed[1]
   for seed in part["eval"]:
     s = seed["summary"]
     assert s["routes"] == 4 and s["goals"] + s["failed"] == 4
@@ -239,7 +239,8 @@ def test_curves_cli_plots_panels_and_refuses_bad_input(tmp_path, capsys):
   rows[2]["seeds/eval/lateral_rmse"] = [0.2, None]  # a seed with no value: no band there
   rows[0]["seeds/loss/critic"] = [0.0, 1.0, 0.5]
   steps, lo, hi = curves._seed_band(rows, "eval/lateral_rmse")
-  assert steps.tolist() == [100] and lo.tolist() == [0.05] and hi.tolist() == [0.15]
+  assert steps.tolist() == [100, 200] and lo[0] == 0.05 and hi[0] == 0.15
+  assert np.isnan(lo[1]) and np.isnan(hi[1])  # one seed with a value: a gap in the band
   assert curves._seed_band(rows, "loss/critic")[2].tolist() == [1.0]
   assert curves._seed_band(rows, "train/alpha") is None
   (run / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in rows) + "\n")
@@ -260,6 +261,18 @@ def test_curves_cli_plots_panels_and_refuses_bad_input(tmp_path, capsys):
     with pytest.raises(SystemExit):
       curves.main(argv + ["--out", str(out)])
     assert message in capsys.readouterr().err
+
+
+def test_eval_record_means_over_seeds_with_an_ended_episode():
+  """Hand values: a seed none of whose evaluation episodes ended is null, not zero."""
+  from rsdrl.loop import eval_record
+
+  rec = eval_record({"eval/lateral_rmse": np.array([0.1, 0.0, 0.3]), "eval/episodes": [2, 0, 1]})
+  assert rec["eval/lateral_rmse"] == pytest.approx(0.2) and rec["eval/episodes"] == 1.0
+  assert rec["seeds/eval/lateral_rmse"] == [0.1, None, 0.3]
+  assert rec["seeds/eval/episodes"] == [2.0, 0.0, 1.0]
+  one = eval_record({"eval/lateral_rmse": np.array([0.0]), "eval/episodes": np.array([0.0])})
+  assert one == {"eval/lateral_rmse": 0.0, "eval/episodes": 0.0}  # one seed: no seeds/ keys
 
 
 def test_returns_at_equal_env_steps():
