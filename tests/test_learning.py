@@ -176,3 +176,15 @@ def test_batched_matches_vmap_with_small_kernels():
   batches = list(chol_batches(jaxpr.jaxpr))
   assert batches and max(batches) <= 3
   assert train.batched(fn, None)(x, tree)["chol"].shape == (n, 4, 4)
+
+
+def test_eval_record_means_over_seeds_with_an_ended_episode():
+  """Hand values: a seed none of whose evaluation episodes ended is null, not zero."""
+  rec = loop.eval_record(
+    {"eval/lateral_rmse": np.array([0.1, 0.0, 0.3]), "eval/episodes": [2, 0, 1]}
+  )
+  assert rec["eval/lateral_rmse"] == pytest.approx(0.2) and rec["eval/episodes"] == 1.0
+  assert rec["seeds/eval/lateral_rmse"] == [0.1, None, 0.3]
+  assert rec["seeds/eval/episodes"] == [2.0, 0.0, 1.0]
+  one = loop.eval_record({"eval/lateral_rmse": np.array([0.0]), "eval/episodes": np.array([0.0])})
+  assert one == {"eval/lateral_rmse": 0.0, "eval/episodes": 0.0}  # one seed: no seeds/ keys

@@ -186,10 +186,10 @@ def test_small_table_end_to_end(tmp_path):
   assert row["seeds"] == 2 and row["routes"] == 8
   per_route = [seed["summary"]["steps"] / 4 for seed in part["eval"]]
   assert row["steps_per_route"]["per_seed"] == pytest.approx(per_route)
+  assert row["steps_per_route"]["mean"] == pytest.approx(np.mean(per_route))
   points = table.speed_error_points(rows, table.load_parts(out))["SAC Sensor-based"]
   expected = [(n, seed["summary"]["rmse_mean"]) for n, seed in zip(per_route, part["eval"])]
   np.testing.assert_allclose([p[:2] for p in points], expected)
-  assert row["steps_per_route"]["mean"] == pytest.approx(np.mean(per_route))
   kept = part["budget"]["stop"] == "total_episodes"
   assert part["budget"]["agent_kept_at_budget"] == kept and row["agent_kept_at_budget"] == [kept]
   # A done part is not run again.
@@ -253,7 +253,7 @@ def test_curves_cli_plots_panels_and_refuses_bad_input(tmp_path, capsys):
   assert curves.main(argv + ["--out", str(speed)]) == 0 and speed.is_file()
   for argv, message in [
     (["--run", str(run), "--x", "eval/episode_length"], "--x eval/episode_length: no series"),
-    (["--run", str(run), "--x", "loss/critic", "--x", "nope"], "numeric metrics: env_steps"),
+    (["--run", str(run), "--x", "nope"], "numeric metrics: env_steps"),
     (["--metrics", str(tmp_path / "nope.jsonl")], "no metrics file"),
     (["--label", "a", "--label", "b", "--metrics", str(run / "metrics.jsonl")], "2 --label"),
     ([], "give at least one"),
@@ -261,18 +261,6 @@ def test_curves_cli_plots_panels_and_refuses_bad_input(tmp_path, capsys):
     with pytest.raises(SystemExit):
       curves.main(argv + ["--out", str(out)])
     assert message in capsys.readouterr().err
-
-
-def test_eval_record_means_over_seeds_with_an_ended_episode():
-  """Hand values: a seed none of whose evaluation episodes ended is null, not zero."""
-  from rsdrl.loop import eval_record
-
-  rec = eval_record({"eval/lateral_rmse": np.array([0.1, 0.0, 0.3]), "eval/episodes": [2, 0, 1]})
-  assert rec["eval/lateral_rmse"] == pytest.approx(0.2) and rec["eval/episodes"] == 1.0
-  assert rec["seeds/eval/lateral_rmse"] == [0.1, None, 0.3]
-  assert rec["seeds/eval/episodes"] == [2.0, 0.0, 1.0]
-  one = eval_record({"eval/lateral_rmse": np.array([0.0]), "eval/episodes": np.array([0.0])})
-  assert one == {"eval/lateral_rmse": 0.0, "eval/episodes": 0.0}  # one seed: no seeds/ keys
 
 
 def test_returns_at_equal_env_steps():
