@@ -16,6 +16,7 @@ import dataclasses
 import importlib
 import sys
 import typing
+import warnings
 from typing import Any, Mapping
 
 from brax import envs as brax_envs
@@ -116,6 +117,12 @@ def make(
     overrides.update(module.held_out_overrides())
   if validation and hasattr(module, "validation_overrides"):
     overrides.update(module.validation_overrides())
+  elif validation:
+    warnings.warn(
+      f"env module {module.__name__!r} has no validation_overrides(): its validation env is "
+      "its training env, so val_best is chosen on the training layouts",
+      stacklevel=2,
+    )
   env = module.load(name, config_overrides=overrides)
   return module.wrap_for_training(env) if wrap else env
 

@@ -74,8 +74,8 @@ def make_rollout(
     episode_return (sum of rewards), route_completion (progress / route length, in [0, 1]),
     goal_reached, collision, lane_departure (0/1), timed_out (still driving at max_steps);
     sum/<metric>: the sum of `state.metrics[<metric>]` over the route's steps.
-  With `trace=True` also per step: lateral (R, T) [m], position (R, T, 2) [m], alive (R, T)
-  (1 on the route's steps), and route_xy (R, trace_points, 2): the ideal route, the lane
+  With `trace=True` also per step: lateral (R, T) [m], position (R, T, 2) [m], reward (R, T),
+  alive (R, T) (1 on the route's steps), and route_xy (R, trace_points, 2): the ideal route, the lane
   centre from the start over the route's length.
   """
   max_steps = max_steps or env.config.episode_length
@@ -103,7 +103,7 @@ def make_rollout(
         "progress": jnp.where(alive, nxt.info["progress"], acc["progress"]),
         "sums": jax.tree.map(lambda s, m: s + live * m, acc["sums"], nxt.metrics),
       }
-      step_trace = (lateral, nxt.pipeline_state.qpos[:, 0:2], live) if trace else None
+      step_trace = (lateral, nxt.pipeline_state.qpos[:, 0:2], nxt.reward, live) if trace else None
       alive = alive & (nxt.done == 0)
       return (nxt, alive, acc), step_trace
 
@@ -139,9 +139,10 @@ def make_rollout(
       **{f"sum/{k}": v for k, v in sums.items()},
     }
     if trace:
-      lateral, position, live = steps  # each with a leading (T,) axis
+      lateral, position, reward, live = steps  # each with a leading (T,) axis
       out["lateral"] = lateral.T
       out["position"] = jnp.swapaxes(position, 0, 1)
+      out["reward"] = reward.T
       out["alive"] = live.T
       fractions = jnp.linspace(0.0, 1.0, trace_points)
 

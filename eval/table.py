@@ -296,14 +296,13 @@ def best_and_worst(per_route: dict) -> tuple[int, int]:
   return int(ok[np.argmin(rmse[ok])]), int(bad[np.argmax(rmse[bad])])
 
 
-def evaluate_run(run_dir: Path, config, protocol: dict, which: str = "final") -> list[dict]:
-  """Scores every seed of a run's final checkpoint (or its validation-best agents,
-  ``which="val_best"``) on the held-out routes (one compile)."""
+def rollout_seeds(run_dir: Path, config, env, routes: int, max_steps, which: str = "final") -> dict:
+  """Every seed's agent of a run (final checkpoint or validation-best) driving ``routes`` routes
+  of ``env`` in one compile, with the per-step traces: host arrays with a leading seed axis."""
   import jax
 
   from eval import evaluate
 
-  env = evaluate.held_out_env(config)
   loaded = [_load_agent(run_dir, env, i, which) for i in range(config.num_seeds)]
   agent, first = loaded[0][0], loaded[0][1]
   # Each load builds its own template, whose static fields need not compare equal: stack the
@@ -313,25 +312,45 @@ def evaluate_run(run_dir: Path, config, protocol: dict, which: str = "final") ->
   states = jax.tree.unflatten(treedef, [jax.numpy.stack(x) for x in zip(*leaves)])
   key = jax.random.PRNGKey(0)
   policy = lambda obs, state: agent.act(state, obs, key, deterministic=True)  # noqa: E731
-  rollout = evaluate.make_rollout(
-    env, policy, protocol["eval"]["routes"], protocol["eval"]["max_steps"], trace=True
+  rollout = evaluate.make_rollout(env, policy, routes, max_steps, trace=True)
+  return jax.device_get(jax.jit(jax.vmap(rollout))(states))
+
+
+def evaluate_run(run_dir: Path, config, protocol: dict, which: str = "final") -> list[dict]:
+  """Scores every seed of a run's final checkpoint (or its validation-best agents,
+  ``which="val_best"``) on the held-out routes (one compile)."""
+  from eval import evaluate, speed_trade
+
+  env = evaluate.held_out_env(config)
+  per_seed = rollout_seeds(
+    run_dir, config, env, protocol["eval"]["routes"], protocol["eval"]["max_steps"], which
   )
-  per_seed = jax.device_get(jax.jit(jax.vmap(rollout))(states))
   results = []
   for i in range(config.num_seeds):
-    per_route = jax.tree.map(lambda x: np.asarray(x[i]), per_seed)
+    per_route = seed_slice(per_seed, i)
     best, worst = best_and_worst(per_route)
     scalars = {k: v.tolist() for k, v in per_route.items() if v.ndim == 1}
+    # The objective the agent was trained for, beside the undiscounted return the summary has
+    # (eval/speed_trade.py): the mean over the routes of sum_t gamma^t r_t.
+    discounted = speed_trade.discounted_returns(
+      per_route["reward"], per_route["alive"], (config.discount,)
+    )[config.discount]
     results.append(
       {
         "seed_index": i,
         "summary": evaluate.summarize(per_route),
+        "discounted_return": {"discount": config.discount, "mean": float(discounted.mean())},
         "per_route": scalars,
         "best": _route_trace(per_route, best),
         "worst": _route_trace(per_route, worst),
       }
     )
   return results
+
+
+def seed_slice(per_seed: dict, i: int) -> dict:
+  """Seed ``i``'s arrays of a ``rollout_seeds`` result."""
+  return {k: np.asarray(v[i]) for k, v in per_seed.items()}
 
 
 def run_part(

@@ -130,6 +130,31 @@ def eval_record(evaluated: dict, prefix: str = "eval") -> dict:
 VAL_METRICS = ("lateral_rmse", "goal_reached", "episode_length")
 
 
+def split_warnings(config: Config, env, val_env=None) -> list[str]:
+  """Warnings about the layout splits a run reads (before it starts): training on the layouts
+  that score (``layouts="eval"``) or choose (``"val"``), and validations cut shorter than an
+  episode. Envs without a ``config.layouts`` (custom ones, the probe) get none."""
+  out = []
+  layouts = getattr(getattr(getattr(env, "unwrapped", env), "config", None), "layouts", None)
+  if layouts in ("eval", "val"):
+    role = "score the held-out routes" if layouts == "eval" else "choose val_best"
+    out.append(
+      f"training on layouts={layouts!r}, the layouts that {role}: that score is no longer "
+      "of unseen layouts (train on layouts='train' or 'random')"
+    )
+  if config.val_every and val_env is not None:
+    length = getattr(
+      getattr(getattr(val_env, "unwrapped", val_env), "config", None), "episode_length", None
+    )
+    if length is not None and config.eval_steps < length:
+      out.append(
+        f"eval_steps={config.eval_steps} is below the validation env's episode_length="
+        f"{length}: a validation episode not at its goal by then counts as not reached, and "
+        "a validation with one such episode cannot choose val_best"
+      )
+  return out
+
+
 class ValBest:
   """Each seed's validation-best agent, kept on the host: the agent of the validation with the
   lowest lateral RMSE among those at which every episode ended at its goal. A seed with no such
@@ -284,6 +309,8 @@ def run(
         f"val_every needs the validation env to report {', '.join(VAL_METRICS)} in its "
         f"metrics; it lacks {', '.join(missing)}"
       )
+  for warning in split_warnings(config, env, val_env):
+    log(f"warning: {warning}")
   meta = prepare_run_dir(run_dir, resume)
   if meta is not None and not meta.get("corrupt"):
     checkpoint.check_compatible(config, meta)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import envs
-from eval import evaluate, table
+from eval import evaluate, speed_trade, table
 
 
 # ---- statistics -------------------------------------------------------------------------------
@@ -67,6 +67,14 @@ def test_constant_offset_single_route():
     assert s[k] == pytest.approx(0.3)
   assert s["step_abs_std"] == pytest.approx(0.0, abs=1e-7)
   assert s["rmse_std"] == pytest.approx(0.0)
+
+
+def test_discounted_returns_against_hand_values():
+  reward = np.array([[1.0, 2.0, 3.0, 9.0], [4.0, 5.0, 9.0, 9.0]])
+  alive = np.array([[1, 1, 1, 0], [1, 1, 0, 0]])  # masked steps hold garbage
+  got = speed_trade.discounted_returns(reward, alive, (0.5, 1.0))
+  np.testing.assert_allclose(got[0.5], [1 + 0.5 * 2 + 0.25 * 3, 4 + 0.5 * 5])
+  np.testing.assert_allclose(got[1.0], [6.0, 9.0])
 
 
 # ---- sensor variants ----------------------------------------------------------------------------
@@ -183,6 +191,8 @@ def test_small_table_end_to_end(tmp_path):
     assert s["routes"] == 4 and s["goals"] + s["failed"] == 4
     assert 0 <= s["step_abs_min"] <= s["rmse_mean"] <= s["step_abs_max"] + 1e-6
     assert seed["best"]["path"] and seed["worst"]["ideal"]
+    assert seed["discounted_return"]["discount"] == part["config"]["discount"]
+    assert np.isfinite(seed["discounted_return"]["mean"])
     # state.metrics are per-step increments (brax's convention): their sums over a route's
     # steps are the route's values, the same as the rollout's own accumulators.
     r = seed["per_route"]
@@ -219,6 +229,16 @@ def test_small_table_end_to_end(tmp_path):
   ):
     table.run_table(table.SMALL_PROTOCOL, out, runs, only=["ddpg-sensor"], log=logs.append)
   assert path.read_bytes() == before and not (out / "parts/ddpg-sensor.s0-1.json").exists()
+  # The speed-trade diagnostic on the same run: each seed's two agents on 3 validation routes;
+  # at discount 1 the discounted return is the rollout's own undiscounted one.
+  trade = speed_trade.compare(runs / "small/sac-sensor.s0-1", routes=3, log=logs.append)
+  assert trade["split"] == "val" and [s["seed"] for s in trade["seeds"]] == [0, 1]
+  assert trade["run_discount"] in trade["discounts"] and 1.0 in trade["discounts"]
+  for s in trade["seeds"]:
+    for which in ("final", "val_best"):
+      a = s[which]
+      assert a["discounted_return"]["1.0"] == pytest.approx(a["return"], rel=1e-5, abs=1e-3)
+      assert 0 < a["steps_per_route"] <= 50 and np.isfinite(a["lateral_rmse"])
 
 
 def test_time_limit_sends_sigterm():

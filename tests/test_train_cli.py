@@ -375,11 +375,11 @@ def test_folder_without_checkpoint_and_unwritable_folder(tmp_path, capsys):
   assert err.count("\n") == 1 and f"cannot write to run folder {blocker / 'run'}" in err
 
 
-def test_val_every_without_a_fitting_validation_env_is_refused_before_compiling(tmp_path):
+def test_val_every_refusals_before_compiling_and_split_warnings(tmp_path):
   from collections import namedtuple
   from types import SimpleNamespace as ns
 
-  from rsdrl.loop import run
+  from rsdrl.loop import run, split_warnings
 
   config = small_config(val_every=1, val_envs=4)
   env = envs.make("tests.probe_env:Probe", {"obs": "sensor"})
@@ -391,6 +391,21 @@ def test_val_every_without_a_fitting_validation_env_is_refused_before_compiling(
   with pytest.raises(RunError, match="lacks episode_length, goal_reached, lateral_rmse"):
     run(config, env, tmp_path / "b", val_env=bare)
   assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+  # Warnings, not refusals: training on the layouts that score or choose, validations cut
+  # shorter than an episode, a custom env module without a validation variant.
+  def car(layouts="train", episode_length=1000):
+    return ns(unwrapped=ns(config=ns(layouts=layouts, episode_length=episode_length)))
+
+  full = config.replace(eval_steps=1000)
+  assert split_warnings(full, car(), car("val")) == [] and split_warnings(full, env, None) == []
+  assert "score the held-out routes" in split_warnings(full, car("eval"), car("val"))[0]
+  assert "choose val_best" in split_warnings(full, car("val"), car("val"))[0]
+  (short,) = split_warnings(config.replace(eval_steps=500), car(), car("val"))
+  assert "eval_steps=500 is below the validation env's episode_length=1000" in short
+  assert split_warnings(config.replace(eval_steps=500, val_every=0), car(), car("val")) == []
+  with pytest.warns(UserWarning, match="has no validation_overrides"):
+    envs.make("tests.probe_env:Probe", {"obs": "sensor"}, validation=True)
 
 
 def test_oversized_env_batch_is_refused_before_init(capsys):
