@@ -75,8 +75,8 @@ def make_rollout(
     goal_reached, collision, lane_departure (0/1), timed_out (still driving at max_steps);
     sum/<metric>: the sum of `state.metrics[<metric>]` over the route's steps.
   With `trace=True` also per step: lateral (R, T) [m], position (R, T, 2) [m], reward (R, T),
-  alive (R, T) (1 on the route's steps), and route_xy (R, trace_points, 2): the ideal route, the lane
-  centre from the start over the route's length.
+  alive (R, T) (1 on the route's steps), and route_xy (R, trace_points, 2): the ideal route,
+  the lane centre from the start over the route's length.
   """
   max_steps = max_steps or env.config.episode_length
   keys = route_keys(num_routes)

@@ -4,13 +4,14 @@ For every seed of a run trained with ``val_every``, its final agent and its vali
 drive the same routes on the validation layouts (never the held-out ones, which only score).
 Per agent: control steps per route, lateral RMSE, the undiscounted return (the paper's reward
 curve sums it) and the discounted return sum_t gamma^t r_t over each route's steps at several
-discounts, the run's own among them. The agent SAC and DDPG train for is the one with the higher
-discounted return at the run's discount; the paper's reward pays every step in proportion to
-the speed, so under a discount whose horizon 1 / (1 - gamma) is shorter than a route, arriving
-sooner is worth more than driving closer to the lane centre, while the undiscounted return of a
-route is nearly the same at any speed (it integrates over the distance driven).
+discounts, the run's own among them. The learner maximises the discounted return (SAC adds its
+entropy term, which the deterministic policy driven here leaves out). The paper's reward pays
+every control step about the speed [m/s], so a route's undiscounted return is about the
+distance driven over the control step (25 per metre at 0.04 s), nearly the same at any speed,
+while under a discount whose horizon 1 / (1 - gamma) is shorter than a route, arriving sooner
+is worth more than driving closer to the lane centre.
 
-    python -m eval.speed_trade --run RUN --out docs/results/table1/speed_trade_PART.json
+    python -m eval.speed_trade --run RUN --out docs/results/table1/speed_trade/PART.json
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ DISCOUNTS = (0.99, 0.995, 0.998, 0.999, 1.0)
 
 def discounted_returns(reward, alive, discounts) -> dict:
   """{gamma: per-route sum_t gamma^t r_t over the route's steps} from (R, T) traces."""
-  reward = np.asarray(reward, np.float64) * (np.asarray(alive) > 0)
+  reward = np.where(np.asarray(alive) > 0, np.asarray(reward, np.float64), 0.0)
   t = np.arange(reward.shape[1])
   return {g: (reward * float(g) ** t).sum(1) for g in discounts}
 

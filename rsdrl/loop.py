@@ -132,11 +132,11 @@ VAL_METRICS = ("lateral_rmse", "goal_reached", "episode_length")
 
 def split_warnings(config: Config, env, val_env=None) -> list[str]:
   """Warnings about the layout splits a run reads (before it starts): training on the layouts
-  that score (``layouts="eval"``) or choose (``"val"``), and validations cut shorter than an
-  episode. Envs without a ``config.layouts`` (custom ones, the probe) get none."""
+  that score (``layouts="eval"``) or, with ``val_every``, choose (``"val"``), and validations
+  cut shorter than an episode. Envs without a ``config.layouts`` (custom ones, the probe) get none."""
   out = []
   layouts = getattr(getattr(getattr(env, "unwrapped", env), "config", None), "layouts", None)
-  if layouts in ("eval", "val"):
+  if layouts == "eval" or (layouts == "val" and config.val_every):
     role = "score the held-out routes" if layouts == "eval" else "choose val_best"
     out.append(
       f"training on layouts={layouts!r}, the layouts that {role}: that score is no longer "

@@ -211,6 +211,7 @@ def test_small_table_end_to_end(tmp_path):
   points = table.speed_error_points(rows, table.load_parts(out))["SAC Sensor-based"]
   expected = [(n, seed["summary"]["rmse_mean"]) for n, seed in zip(per_route, part["eval"])]
   np.testing.assert_allclose([p[:2] for p in points], expected)
+  assert not any("warning:" in line for line in logs)  # the protocol's splits: nothing to warn of
   kept = part["budget"]["stop"] == "total_episodes"
   assert part["budget"]["agent_kept_at_budget"] == kept and row["agent_kept_at_budget"] == [kept]
   # A done part is not run again.

@@ -403,7 +403,7 @@ def test_val_every_refusals_before_compiling_and_split_warnings(tmp_path):
   assert "choose val_best" in split_warnings(full, car("val"), car("val"))[0]
   (short,) = split_warnings(config.replace(eval_steps=500), car(), car("val"))
   assert "eval_steps=500 is below the validation env's episode_length=1000" in short
-  assert split_warnings(config.replace(eval_steps=500, val_every=0), car(), car("val")) == []
+  assert split_warnings(config.replace(eval_steps=500, val_every=0), car("val"), car()) == []
   with pytest.warns(UserWarning, match="has no validation_overrides"):
     envs.make("tests.probe_env:Probe", {"obs": "sensor"}, validation=True)
 
