@@ -149,10 +149,12 @@ class Row:
   obs: str
   env: tuple = ()  # extra env (key, value) pairs
   note: str = ""
+  config: tuple = ()  # extra training-config (key, value) pairs (diagnostic rows)
 
   @property
   def name(self) -> str:
     extra = "".join(f"-{v}" if k == "sensor" else f"-{k}{v}" for k, v in self.env)
+    extra += "".join(f"-{k}{v}" for k, v in self.config)
     return f"{self.algo}-{self.obs}{extra}".replace("camera_depthTrue", "rgbd")
 
   @property
@@ -172,6 +174,9 @@ EXTRA_ROWS = (
   # from fitting the training layouts.
   Row("sac", "fusion", (("layouts", "random"),), "a new training layout every episode"),
   Row("sac", "sensor", (("layouts", "random"),), "a new training layout every episode"),
+  # Diagnostic row: the discount's horizon against the reward's pay for speed
+  # (eval/speed_trade.py): does a longer horizon train a slower, more accurate agent?
+  Row("sac", "sensor", note="discount 0.999", config=(("discount", 0.999),)),
 )
 
 
@@ -217,7 +222,11 @@ def make_config(protocol: dict, part: Part):
   _, Config, resolve = _train_api()
   fields = {f.name for f in dataclasses.fields(Config)}
   env = {**protocol["env"], **dict(part.row.env)}
-  keys = {**protocol["config"], **protocol.get("obs_config", {}).get(part.row.obs, {})}
+  keys = {
+    **protocol["config"],
+    **protocol.get("obs_config", {}).get(part.row.obs, {}),
+    **dict(part.row.config),
+  }
   by_episodes = "total_episodes" in fields
   if by_episodes:
     keys["total_episodes"] = protocol["episodes"]
