@@ -31,11 +31,14 @@ ROUTE_SEED = 2023
 NUM_ROUTES = 25
 
 
-def held_out_env(config):
+def held_out_env(config, validation: bool = False):
   """The held-out route env of a run's config (`rsdrl.config.Config`): the run's env settings,
-  evaluation layouts, fixed weather, no auto-reset."""
+  evaluation layouts, fixed weather, no auto-reset. ``validation=True``: the validation layouts
+  instead (the same routes, for diagnostics that must not read the held-out ones)."""
   overrides = {**dict(config.env_overrides), "obs": config.obs}
-  return envs.make(config.env, overrides, held_out=True, wrap=False)
+  return envs.make(
+    config.env, overrides, held_out=not validation, validation=validation, wrap=False
+  )
 
 
 def route_keys(num_routes: int = NUM_ROUTES):

@@ -49,8 +49,7 @@ def compare(run_dir: Path, routes: int, discounts=DISCOUNTS, log=print) -> dict:
   """Both agents of every seed of ``run_dir`` on ``routes`` validation routes."""
   import jax
 
-  import envs
-  from eval import provenance, table
+  from eval import evaluate, provenance, table
   from rsdrl import checkpoint
 
   config = checkpoint.read_config(run_dir)
@@ -61,9 +60,7 @@ def compare(run_dir: Path, routes: int, discounts=DISCOUNTS, log=print) -> dict:
     )
   meta = found[0]
   discounts = tuple(sorted({*discounts, config.discount}))
-  env = envs.make(
-    config.env, {**dict(config.env_overrides), "obs": config.obs}, validation=True, wrap=False
-  )
+  env = evaluate.held_out_env(config, validation=True)
   start = time.perf_counter()
   rollouts = {
     which: table.rollout_seeds(run_dir, config, env, routes, None, which)

@@ -130,12 +130,17 @@ def eval_record(evaluated: dict, prefix: str = "eval") -> dict:
 VAL_METRICS = ("lateral_rmse", "goal_reached", "episode_length")
 
 
+def _env_config(env):
+  """The config of a (possibly wrapped) env, None where it has none (custom envs, the probe)."""
+  return getattr(getattr(env, "unwrapped", env), "config", None)
+
+
 def split_warnings(config: Config, env, val_env=None) -> list[str]:
   """Warnings about the layout splits a run reads (before it starts): training on the layouts
   that score (``layouts="eval"``) or, with ``val_every``, choose (``"val"``), and validations
   cut shorter than an episode. Envs without a ``config.layouts`` (custom ones, the probe) get none."""
   out = []
-  layouts = getattr(getattr(getattr(env, "unwrapped", env), "config", None), "layouts", None)
+  layouts = getattr(_env_config(env), "layouts", None)
   if layouts == "eval" or (layouts == "val" and config.val_every):
     role = "score the held-out routes" if layouts == "eval" else "choose val_best"
     out.append(
@@ -143,9 +148,7 @@ def split_warnings(config: Config, env, val_env=None) -> list[str]:
       "of unseen layouts (train on layouts='train' or 'random')"
     )
   if config.val_every and val_env is not None:
-    length = getattr(
-      getattr(getattr(val_env, "unwrapped", val_env), "config", None), "episode_length", None
-    )
+    length = getattr(_env_config(val_env), "episode_length", None)
     if length is not None and config.eval_steps < length:
       out.append(
         f"eval_steps={config.eval_steps} is below the validation env's episode_length="
