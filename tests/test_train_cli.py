@@ -231,6 +231,22 @@ def test_short_run_outputs_resume_and_refusals(tmp_path, capsys):
   assert sorted(p.relative_to(run) for p in run.rglob("*")) == before
   assert len(read_jsonl(run)) == 6
 
+  # Resumed with val_every=0, the run's newest checkpoint has no validation-best agents beside
+  # it: the older ones are refused as another stretch's, and a run with none says so.
+  assert cli.main(["--run", str(run), "--resume", "--steps", "1120", "--set", "val_every=0"]) == 0
+  capsys.readouterr()
+  assert checkpoint.steps(run) == [1120, 960] and checkpoint.steps(run, "val_best") == [960]
+  with pytest.raises(RunError, match="are of env step 960, the newest checkpoint of 1120"):
+    checkpoint.load_agent(run, probe_env, 0, which="val_best")
+  shutil.rmtree(run / "val_best")
+  from eval.__main__ import main as eval_main
+
+  with pytest.raises(SystemExit) as exit_info:
+    eval_main(["--run", str(run), "--agent", "val_best"])
+  err = capsys.readouterr().err
+  assert exit_info.value.code == 2 and "has no validation-best agents" in err
+  assert "Traceback" not in err
+
 
 def small_config(**kw):
   defaults = dict(
@@ -375,7 +391,7 @@ def test_folder_without_checkpoint_and_unwritable_folder(tmp_path, capsys):
   assert err.count("\n") == 1 and f"cannot write to run folder {blocker / 'run'}" in err
 
 
-def test_val_every_refusals_before_compiling_and_split_warnings(tmp_path):
+def test_val_every_refusals_before_compiling_and_split_warnings(tmp_path, monkeypatch):
   from collections import namedtuple
   from types import SimpleNamespace as ns
 
@@ -391,6 +407,12 @@ def test_val_every_refusals_before_compiling_and_split_warnings(tmp_path):
   with pytest.raises(RunError, match="lacks episode_length, goal_reached, lateral_rmse"):
     run(config, env, tmp_path / "b", val_env=bare)
   assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+  # Validations choose per process; across hosts they are refused (one process faking two).
+  with monkeypatch.context() as m:
+    m.setattr(jax, "process_count", lambda: 2)
+    with pytest.raises(RunError, match="val_every runs in one process only"):
+      run(config, env, tmp_path / "c", val_env=env)
+  assert not (tmp_path / "c").exists()
 
   # Warnings, not refusals: training on the layouts that score or choose, validations cut
   # shorter than an episode, a custom env module without a validation variant.
