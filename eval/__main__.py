@@ -9,6 +9,7 @@ Routes, metrics and the table are described in eval/evaluate.py.
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from pathlib import Path
 
@@ -51,14 +52,20 @@ def main(argv=None):
     parser.error("nothing to evaluate: give --run RUN (repeatable) and/or --reference")
   if args.routes <= 0:
     parser.error(f"--routes must be positive, got {args.routes}")
+  from eval.provenance import output_problem
   from rsdrl import checkpoint
 
+  for flag, path in (("--table", args.table), ("--json", args.json)):
+    if path and (problem := output_problem(path)):
+      parser.error(f"{flag} {path}: {problem}")
   for run in args.run:
     if not checkpoint.steps(Path(run)):
       parser.error(
         f"--run {run}: no checkpoint under {Path(run) / 'checkpoints'} (expected a run folder "
         "written by `make train`)"
       )
+    if not os.access(run, os.W_OK | os.X_OK):
+      parser.error(f"--run {run}: cannot write its eval JSON there (permission denied)")
 
   rows = []
   if args.reference:
@@ -70,6 +77,10 @@ def main(argv=None):
     except (checkpoint.RunError, FileNotFoundError, ValueError) as e:
       parser.error(f"--run {run}: {e}")
     env = evaluate.held_out_env(config)
+    try:
+      evaluate.check_routes(env)
+    except ValueError as e:
+      parser.error(f"--run {run}: {e}")
     if args.split == "train":  # the run's own layouts, in the fixed evaluation weather
       overrides = {**dict(config.env_overrides), "obs": config.obs, "randomize_weather": False}
       env = envs.make(config.env, overrides, wrap=False)
@@ -106,7 +117,9 @@ def main(argv=None):
       )
   if args.table:
     Path(args.table).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.table).write_text(evaluate.markdown_table(results))
+    tmp = Path(args.table + ".tmp")
+    tmp.write_text(evaluate.markdown_table(results))
+    tmp.replace(args.table)
     print(f"wrote {args.table}")
   if args.json:
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)

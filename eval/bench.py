@@ -731,6 +731,22 @@ def parse_args(argv=None):
     args.sections = ["updates", "memory", "loop"]
   if args.brax_sac and "brax_sac" not in args.sections:
     args.sections = args.sections + ["brax_sac"]
+  # Every number and path is checked here, before the first section compiles anything.
+  for name, value in sorted(vars(args).items()):
+    values = value if isinstance(value, list) else [value]
+    least = 0 if name in ("sbs_episode_length", "sbs_learning_starts") else 1  # 0: the default
+    if any(isinstance(v, int) and not isinstance(v, bool) and v < least for v in values):
+      p.error(f"--{name.replace('_', '-')} must be at least {least}, got {value}")
+  if "time_to_agent" in args.sections:
+    try:
+      time_to_agent_config(args)
+    except ValueError as e:
+      p.error(f"--tta-set: {e}")
+  args.out = args.out or str(provenance.RESULTS / f"bench_{jax.default_backend()}.json")
+  if not args.out.endswith(".json"):
+    p.error(f"--out {args.out}: expected a .json file path")
+  if problem := provenance.output_problem(args.out):
+    p.error(f"--out {args.out}: {problem}")
   return args
 
 
@@ -751,12 +767,16 @@ def main(argv=None) -> dict:
     "side_by_side": None,
     "time_to_agent": None,
   }
-  path = args.out or os.path.join("docs/results", f"bench_{info['backend']}.json")
+  path = args.out
+  # Results so far go to <name>.partial.json after every case (what a killed run measured is
+  # kept there); only a finished run replaces <name>.json, so a failure never overwrites it.
+  partial = path if path.endswith(".partial.json") else path[: -len(".json")] + ".partial.json"
 
   def save():
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    with open(path, "w") as f:
+    os.makedirs(os.path.dirname(partial) or ".", exist_ok=True)
+    with open(partial + ".tmp", "w") as f:
       json.dump(out, f, indent=2)
+    os.replace(partial + ".tmp", partial)
 
   for obs in args.obs if "updates" in args.sections else []:
     spec = obs_spec(obs, args.image_size)
@@ -822,6 +842,8 @@ def main(argv=None) -> dict:
       flush=True,
     )
   save()
+  if partial != path:
+    os.replace(partial, path)
   print(
     f"\n{'algo':5s} {'obs':7s} {'batch':>6s} {'variant':12s} {'ms/update':>10s} {'steps/s':>9s} "
     f"{'x base':>7s} {'floor ms':>9s}  card: {card}"

@@ -31,7 +31,9 @@ import jax
 import jax.numpy as jnp
 
 import envs
+from eval import provenance
 from eval.bench import machine_info
+from eval.provenance import output_problem
 from rsdrl import train
 
 
@@ -168,9 +170,27 @@ def main(argv=None):
     ],
   )
   parser.add_argument(
-    "--out", default="docs/results", help="folder for bench_env_<backend>.json, or a .json path"
+    "--out",
+    default=str(provenance.RESULTS),
+    help="folder for bench_env_<backend>.json, or a .json path",
   )
   args = parser.parse_args(argv)
+  for name in ("batch", "steps", "size"):
+    values = getattr(args, name)
+    if any(v <= 0 for v in (values if isinstance(values, list) else [values])):
+      parser.error(f"--{name} must be positive, got {values}")
+  path = args.out if args.out.endswith(".json") else None
+  problem = (
+    output_problem(path)
+    if path
+    else (
+      f"{args.out} is a file; expected a folder or a .json path"
+      if os.path.isfile(args.out)
+      else output_problem(os.path.join(args.out, "bench_env.json"))
+    )
+  )
+  if problem:
+    parser.error(f"--out {args.out}: {problem}")
   info = machine_info()
   results = []
   for batch in args.batch:
@@ -202,8 +222,9 @@ def main(argv=None):
   else:
     os.makedirs(args.out, exist_ok=True)
     path = os.path.join(args.out, f"bench_env_{info['backend']}.json")
-  with open(path, "w") as f:
+  with open(path + ".tmp", "w") as f:
     json.dump({"machine": info, "settings": vars(args), "results": results}, f, indent=2)
+  os.replace(path + ".tmp", path)
   print(f"wrote {path}")
 
 

@@ -24,7 +24,7 @@ import sys
 import time
 from pathlib import Path
 
-RESULTS = Path(__file__).resolve().parent.parent / "docs" / "results"
+from eval.provenance import RESULTS
 
 # name: (JSON file, module, arguments, estimated seconds on one H100 / H200, compile included)
 PARTS = {

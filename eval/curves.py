@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from eval.provenance import RESULTS
+
 
 def _is_number(row: dict, key: str) -> bool:
   return isinstance(row.get(key), (int, float))
@@ -195,7 +197,7 @@ def main(argv=None) -> int:
     default="env_steps",
     help="the metric on the x axis (default env_steps; eval/episode_length: keys at equal speed)",
   )
-  p.add_argument("--out", default="docs/results/learning_curves.png")
+  p.add_argument("--out", default=str(RESULTS / "learning_curves.png"))
   args = p.parse_args(argv)
   if len(args.label) > len(args.metrics):
     p.error(f"{len(args.label)} --label for {len(args.metrics)} --metrics")
@@ -206,6 +208,12 @@ def main(argv=None) -> int:
   ]
   if not paths:
     p.error("give at least one --run or --metrics")
+  from eval.provenance import output_problem
+
+  if Path(args.out).suffix.lower() not in (".png", ".pdf", ".svg"):
+    p.error(f"--out {args.out}: expected a .png, .pdf or .svg file path")
+  if problem := output_problem(args.out):
+    p.error(f"--out {args.out}: {problem}")
   labels = [label for label, _ in paths]
   twice = sorted({label for label in labels if labels.count(label) > 1})
   if twice:
@@ -214,13 +222,21 @@ def main(argv=None) -> int:
   if missing:
     p.error(f"no metrics file: {', '.join(missing)}")
   keys = args.keys or (DIAGNOSTIC_KEYS if args.diagnostics else CURVE_KEYS)
-  series = {label: read_metrics(path) for label, path in paths}
+  series = {}
+  for label, path in paths:
+    try:
+      series[label] = read_metrics(path)
+    except (ValueError, UnicodeDecodeError, AttributeError) as e:
+      p.error(f"{path}: not a metrics.jsonl (one JSON object per line): {e}")
+  logged = sorted({k for rows in series.values() for r in rows for k in r if _is_number(r, k)})
+  unknown = [k for k in args.keys or [] if k not in logged]
+  if unknown:
+    p.error(f"--keys {' '.join(unknown)}: no series logs it; numeric metrics: {', '.join(logged)}")
   if args.x != "env_steps":
     lacking = [
       label for label, rows in series.items() if not any(_is_number(r, args.x) for r in rows)
     ]
     if len(lacking) == len(series):
-      logged = sorted({k for rows in series.values() for r in rows for k in r if _is_number(r, k)})
       p.error(f"--x {args.x}: no series logs it as a number; numeric metrics: {', '.join(logged)}")
     if lacking:
       print(f"--x {args.x}: not logged by {', '.join(lacking)}: left out", file=sys.stderr)

@@ -55,6 +55,15 @@ def _lateral_offset(state) -> jax.Array:
   ).lateral
 
 
+def check_routes(env) -> None:
+  """ValueError unless ``env`` has the held-out routes this module drives (CarTrack's)."""
+  if not hasattr(env, "reset_to") or not hasattr(getattr(env, "config", None), "num_eval_layouts"):
+    raise ValueError(
+      f"the route evaluation drives CarTrack's routes (env.reset_to, env.config.num_eval_layouts); "
+      f"{type(env).__name__} has none: evaluate a CarTrack or CarTrackObstacles run"
+    )
+
+
 def make_rollout(
   env,
   policy: Callable,
@@ -81,6 +90,7 @@ def make_rollout(
   alive (R, T) (1 on the route's steps), and route_xy (R, trace_points, 2): the ideal route,
   the lane centre from the start over the route's length.
   """
+  check_routes(env)
   max_steps = max_steps or env.config.episode_length
   keys = route_keys(num_routes)
   layouts = jnp.arange(num_routes) % env.config.num_eval_layouts

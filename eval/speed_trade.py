@@ -117,11 +117,15 @@ def main(argv=None):
   if args.routes <= 0:
     parser.error(f"--routes must be positive, got {args.routes}")
   from eval import evaluate
+  from eval.provenance import output_problem
+
+  if args.out and (problem := output_problem(args.out)):
+    parser.error(f"--out {args.out}: {problem}")
   from rsdrl import checkpoint
 
   try:
     payload = compare(Path(args.run), args.routes)
-  except (checkpoint.RunError, FileNotFoundError) as e:
+  except (checkpoint.RunError, FileNotFoundError, ValueError) as e:
     parser.error(f"--run {args.run}: {e}")
   if args.out:
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)

@@ -44,6 +44,8 @@ import numpy as np
 from eval import provenance
 from rsdrl import presets
 
+RESULTS = provenance.RESULTS / "table1"
+
 # The protocol every Table I row uses. `config`: rsdrl Config keys (the same for all rows);
 # `env`: env config keys (training; evaluation adds the held-out layouts and default weather).
 PAPER_PROTOCOL = {
@@ -454,7 +456,19 @@ def load_parts(out: Path) -> dict[str, dict]:
   folder = out / "parts"
   if not folder.is_dir():
     return {}
-  return {p.stem: json.loads(p.read_text()) for p in sorted(folder.glob("*.json"))}
+  done = {}
+  for p in sorted(folder.glob("*.json")):
+    try:
+      payload = json.loads(p.read_text())
+    except (ValueError, UnicodeDecodeError) as e:
+      raise ValueError(f"{p}: not a part JSON ({e}); move it out of {folder}") from None
+    missing = sorted({"part", "row", "config", "complete"} - set(payload))
+    if not isinstance(payload, dict) or missing:
+      raise ValueError(
+        f"{p}: not a part JSON (lacks {', '.join(missing)}); move it out of {folder}"
+      )
+    done[p.stem] = payload
+  return done
 
 
 # Config keys that say how a part was run or logged, not what it trained.
@@ -869,10 +883,11 @@ def run_table(
   check_not_stale(protocol, out, done)
   todo = [p for p in parts(protocol, extra) if only is None or p.name in only or p.row.name in only]
   if only:
-    known = {p.name for p in parts(protocol)} | {p.row.name for p in parts(protocol)}
+    known = {p.name for p in parts(protocol, extra)} | {p.row.name for p in parts(protocol, extra)}
     unknown = sorted(set(only) - known)
     if unknown:
-      raise ValueError(f"unknown part(s) {unknown}; valid: {', '.join(sorted(known))}")
+      also = "" if extra else " (extra rows are off: drop --no-extra)"
+      raise ValueError(f"unknown part(s) {unknown}{also}; valid: {', '.join(sorted(known))}")
   for part in todo:
     if part.name in done and (done[part.name]["complete"] or not redo_incomplete):
       continue
@@ -902,15 +917,27 @@ def main(argv=None) -> int:
   parser.add_argument("--list", action="store_true", help="list the parts and their status")
   parser.add_argument("--report", action="store_true", help="only rewrite the report")
   args = parser.parse_args(argv)
+  from rsdrl.checkpoint import RunError
+
+  if args.small and "--protocol" in (argv if argv is not None else sys.argv[1:]):
+    parser.error("--small is the small protocol: give --small or --protocol, not both")
+  if args.time_limit is not None and not args.time_limit > 0:
+    parser.error(f"--time-limit must be positive seconds, got {args.time_limit}")
   protocol = PROTOCOLS["small" if args.small else args.protocol]
   if args.out:
     out = Path(args.out)
   elif protocol["name"] == "paper":
-    out = Path("docs/results/table1")
+    out = RESULTS
   else:
     out = Path(tempfile.gettempdir()) / f"rsdrl-table1-{protocol['name']}"
+  if out.exists() and not out.is_dir():
+    parser.error(f"--out {out} is a file; expected the table's folder")
   if args.list:
-    done = load_parts(out)
+    try:
+      done = load_parts(out)
+    except ValueError as e:
+      print(f"error: {e}", file=sys.stderr)
+      return 2
     for p in parts(protocol, not args.no_extra):
       state = "pending"
       if p.name in done:
@@ -921,7 +948,10 @@ def main(argv=None) -> int:
     return 0
   try:
     if args.report:
-      check_not_stale(protocol, out, load_parts(out))
+      done = load_parts(out)
+      if not done:  # nothing to report: leave a committed table as it is
+        raise ValueError(f"no parts done under {out / 'parts'}: nothing to report")
+      check_not_stale(protocol, out, done)
       report(protocol, out)
       return 0
     run_table(
@@ -936,6 +966,9 @@ def main(argv=None) -> int:
   except ValueError as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
+  except (RunError, MemoryError) as e:  # a part's run refused (folder, memory)
+    print(f"error: {e}", file=sys.stderr)
+    return 1
   return 0
 
 

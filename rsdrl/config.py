@@ -208,6 +208,9 @@ PRESET_KEYS = (
 )
 
 
+_MAX_SEED = 2**31 - 1
+
+
 def _validate(config: Config) -> None:
   """Type, range and finiteness of every set key, then the cross-key rules once resolved.
   Raises ValueError naming the key, the value and what is valid."""
@@ -221,6 +224,10 @@ def _validate(config: Config) -> None:
     values = value if isinstance(value, tuple) else (value,)
     if isinstance(value, tuple) and not value:
       raise ValueError(f"config key {name!r} must not be empty")
+    if isinstance(value, tuple) and not all(
+      isinstance(v, int) and not isinstance(v, bool) for v in value
+    ):  # widths, channels and strides
+      raise ValueError(f"config key {name!r} must be whole numbers, got {value!r}")
     for v in values:
       if isinstance(v, bool) or not isinstance(v, (int, float)):
         continue
@@ -235,6 +242,11 @@ def _validate(config: Config) -> None:
         raise ValueError(f"config key {name!r} must be in [0, 1], got {value!r}")
       if check == "frac" and not 0.0 < v <= 1.0:
         raise ValueError(f"config key {name!r} must be in (0, 1], got {value!r}")
+  if not config.seed + config.num_seeds <= _MAX_SEED:
+    raise ValueError(
+      f"config key 'seed' must be below {_MAX_SEED - config.num_seeds + 1} with num_seeds="
+      f"{config.num_seeds} (a 32-bit seed per vmapped seed), got {config.seed}"
+    )
   if len(config.block_channels) != len(config.block_strides):
     raise ValueError(
       "config keys 'block_channels' and 'block_strides' must have one entry per block, got "

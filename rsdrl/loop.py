@@ -237,13 +237,22 @@ def _truncate_jsonl(path: Path, env_steps: int) -> None:
 def prepare_run_dir(run_dir: Path, resume: bool) -> dict | None:
   """Checks the folder before anything is compiled; returns the checkpoint meta to resume
   from (None: start fresh). Raises RunError with a one-line message."""
+  if run_dir.exists() and not run_dir.is_dir():
+    raise RunError(f"run folder {run_dir} is a file, not a folder: choose another --run")
   if resume:
     if not run_dir.is_dir():
       raise RunError(f"--resume: run folder {run_dir} does not exist")
     try:
-      return checkpoint.read_meta(run_dir)  # None: no checkpoint yet, start fresh
+      meta = checkpoint.read_meta(run_dir)  # None: no checkpoint yet, start fresh
     except checkpoint.CorruptCheckpoint:
       return {"corrupt": True}  # restore falls back to an earlier step
+    known = ("config.json", "metrics.jsonl", "checkpoints")
+    if meta is None and any(run_dir.iterdir()) and not any((run_dir / k).exists() for k in known):
+      raise RunError(
+        f"--resume: {run_dir} is not a run folder (no config.json, metrics.jsonl or "
+        "checkpoints/ in it); its files are left as they are: choose another --run"
+      )
+    return meta
   if run_dir.exists() and any(run_dir.iterdir()):
     raise RunError(
       f"run folder {run_dir} exists and is not empty; pass --resume to continue it (a folder "
@@ -323,13 +332,18 @@ def run(
 
     # Every process has checked the folder before the first one writes to it.
     multihost_utils.sync_global_devices("rsdrl: run folder checked")
+  created = not run_dir.exists()
   _write_probe(run_dir)
   try:
     mesh = make_mesh(config.devices)
     trainer = make_train(
       config, env, eval_env, mesh=mesh, val_env=val_env if config.val_every else None
     )
-  except ValueError as e:  # the device count against the config's sizes, before compiling
+  except (ValueError, MemoryError) as e:  # the sizes against the devices, before compiling
+    if created and primary and not any(run_dir.iterdir()):
+      run_dir.rmdir()  # refused before anything was written: leave no empty run folder
+    if isinstance(e, MemoryError):
+      raise
     raise RunError(str(e)) from None
   sizes = trainer.sizes
   with_data = checkpoint.saves_data(config, sizes.replay_bytes)
@@ -361,14 +375,9 @@ def run(
       val_best = _resume_val_best(run_dir, state, sizes, config, last_saved, log)
   elif resume:
     log(f"{run_dir} has no checkpoint yet: starting from the beginning")
-  if primary:  # after the resume checks: a refused resume leaves the folder as it was
-    (run_dir / "config.json").write_text(json.dumps(config.to_dict(), indent=2))
-  jsonl_path = run_dir / "metrics.jsonl"
-  if primary:
-    _truncate_jsonl(jsonl_path, last_saved or 0)
   transitions_per_epoch = sizes.num_envs * sizes.steps_per_epoch
   start_epoch = int(state.iteration) // sizes.steps_per_epoch
-  if start_epoch >= sizes.num_epochs:
+  if start_epoch >= sizes.num_epochs:  # before config.json: a finished run is left as it was
     mngr.close()
     log(f"{run_dir} already finished at env step {last_saved}; raise --steps to continue it")
     return {
@@ -377,6 +386,11 @@ def run(
       "perf": None,
       "metrics": {},
     }
+  if primary:  # after the resume checks: a refused resume leaves the folder as it was
+    (run_dir / "config.json").write_text(json.dumps(config.to_dict(), indent=2))
+  jsonl_path = run_dir / "metrics.jsonl"
+  if primary:
+    _truncate_jsonl(jsonl_path, last_saved or 0)
   writer = SummaryWriter(str(run_dir / "tb")) if primary else _NoWriter()
   jsonl = open(jsonl_path if primary else os.devnull, "a")
   eval_key = jax.random.PRNGKey(config.seed + 1_000_003)

@@ -173,6 +173,17 @@ def derive_sizes(
   n = config.num_envs
   _check_divisible(config, num_devices, sample_shards)
   env_bytes = _nbytes(env_state_shape) * config.num_seeds
+  # The sampled batch (obs and next obs of every transition, every seed): a lower bound of the
+  # learner's memory (its activations are larger), enough to refuse a batch that cannot fit.
+  batch_bytes = replay.estimate_bytes(obs_spec, 2 * config.batch_size, env.action_size)
+  batch_bytes *= config.num_seeds
+  have, where = replay.available_bytes()
+  if batch_bytes // num_devices > 0.8 * have:
+    raise MemoryError(
+      f"batch_size={config.batch_size}: the sampled transitions of {config.num_seeds} seed(s) "
+      f"alone need {batch_bytes / num_devices / 2**30:.2f} GiB but only {have / 2**30:.2f} GiB "
+      f"of {where} is available (limit 80%); lower --set batch_size"
+    )
   need = replay.check_fits(
     obs_spec,
     config.replay_capacity,

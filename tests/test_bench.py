@@ -18,6 +18,7 @@ def test_bench_tiny_writes_the_schema(tmp_path):
   )
   data = json.loads(path.read_text())
   assert data == json.loads(json.dumps(out))
+  assert not (tmp_path / "bench.partial.json").exists()  # a finished run: renamed to bench.json
   assert set(data) == {
     "machine",
     "settings",
@@ -176,6 +177,42 @@ def test_bench_plan_runs_pending_parts_once(tmp_path, monkeypatch, capsys):
   assert not list(out.glob("*.partial.json"))  # "ok" was renamed; "bad" wrote nothing
   bench_plan.main(["--out", str(out), "--part", "ok"])
   assert "ok: done" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+  "argv,message",
+  [
+    (["--batch", "8", "0"], "--batch must be at least 1, got [8, 0]"),
+    (["--repeats", "0"], "--repeats must be at least 1"),
+    (["--sections", "time_to_agent", "--tta-set", "foo=1"], "--tta-set: unknown config key 'foo'"),
+    (["--out", "bench.txt"], "--out bench.txt: expected a .json file path"),
+  ],
+)
+def test_bench_arguments_refused_before_any_section(argv, message, capsys):
+  with pytest.raises(SystemExit):
+    bench.parse_args(["--tiny", *argv])
+  assert message in capsys.readouterr().err
+
+
+def test_bench_failure_keeps_the_previous_json(tmp_path, monkeypatch):
+  """Cases so far go to <name>.partial.json; <name>.json is replaced only by a finished run."""
+  path = tmp_path / "bench.json"
+  path.write_text('{"old": true}')
+  calls = []
+
+  def one_case(args, algo, obs, batch, variant, buffer, spec):
+    calls.append(variant)
+    if len(calls) == 2:
+      raise RuntimeError("device lost")
+    return {"ms_per_update": 1.0, "grad_steps_per_s": 1e3, "flops": None, "floor_ms": None}
+
+  monkeypatch.setattr(bench, "bench_update", one_case)
+  argv = ["--tiny", "--sections", "updates", "--obs", "sensor", "--algos", "sac"]
+  with pytest.raises(RuntimeError, match="device lost"):
+    bench.main(argv + ["--variants", "baseline", "fast", "--out", str(path)])
+  assert json.loads(path.read_text()) == {"old": True}
+  partial = json.loads((tmp_path / "bench.partial.json").read_text())
+  assert len(partial["updates"]) == 1  # what the failed run measured before it failed
 
 
 def test_time_to_agent_config_later_keys_win():

@@ -289,10 +289,49 @@ def test_curves_cli_plots_panels_and_refuses_bad_input(tmp_path, capsys):
     (["--metrics", str(tmp_path / "nope.jsonl")], "no metrics file"),
     (["--label", "a", "--label", "b", "--metrics", str(run / "metrics.jsonl")], "2 --label"),
     ([], "give at least one"),
+    (["--run", str(run), "--keys", "nope"], "--keys nope: no series logs it; numeric metrics: env"),
+    (["--metrics", str(tmp_path / "bad.jsonl")], "not a metrics.jsonl (one JSON object per line)"),
   ]:
+    (tmp_path / "bad.jsonl").write_text("x\n")
     with pytest.raises(SystemExit):
       curves.main(argv + ["--out", str(out)])
     assert message in capsys.readouterr().err
+  for bad_out, message in [(tmp_path, "expected a .png, .pdf or .svg"), (run, "expected a .png")]:
+    with pytest.raises(SystemExit):
+      curves.main(["--run", str(run), "--out", str(bad_out)])
+    assert message in capsys.readouterr().err
+
+
+def test_output_paths_are_checked_before_the_work(tmp_path, capsys):
+  """A bad output path is refused before anything is evaluated or rewritten."""
+  from eval.__main__ import main as eval_main
+  from eval.provenance import output_problem
+
+  afile = tmp_path / "afile"
+  afile.write_text("keep")
+  assert output_problem(tmp_path / "new" / "deeper" / "x.json") is None
+  assert "is a directory" in output_problem(tmp_path)
+  assert f"{afile} is a file, not a folder" in output_problem(afile / "x.json")
+  for flag in ("--table", "--json"):
+    with pytest.raises(SystemExit) as exit_info:
+      eval_main(["--reference", flag, str(tmp_path)])
+    assert exit_info.value.code == 2 and f"{flag} {tmp_path}: " in capsys.readouterr().err
+  # Table I: a report from no parts would blank a committed table; a broken part file is named.
+  out = tmp_path / "table1"
+  (out / "parts").mkdir(parents=True)
+  assert table.main(["--small", "--report", "--out", str(out)]) == 2
+  assert "no parts done under" in capsys.readouterr().err and not (out / "table1.md").exists()
+  (out / "parts" / "x.json").write_text("{broken")
+  for argv in (["--report"], ["--list"]):
+    assert table.main(["--small", *argv, "--out", str(out)]) == 2
+    assert f"{out / 'parts' / 'x.json'}: not a part JSON" in capsys.readouterr().err
+  (out / "parts" / "x.json").unlink()
+  assert table.main(["--small", "--no-extra", "--part", "sac-sensor-world", "--out", str(out)]) == 2
+  assert "extra rows are off: drop --no-extra" in capsys.readouterr().err
+  with pytest.raises(SystemExit):
+    table.main(["--small", "--protocol", "paper", "--report"])
+  assert "give --small or --protocol, not both" in capsys.readouterr().err
+  assert afile.read_text() == "keep"
 
 
 def test_returns_at_equal_env_steps():

@@ -72,6 +72,8 @@ def no_compile(monkeypatch):
     (["--set", "env.no_such_key=1"], "unknown config key 'no_such_key'"),
     (["--env", "tests.probe_env:Nope"], "unknown env 'Nope'"),
     (["--resume"], "--resume needs --run"),
+    (["--set", "hidden_sizes=1.5"], "'hidden_sizes' must be whole numbers, got (1.5,)"),
+    (["--seed", str(2**31)], "'seed' must be below 2147483647 with num_seeds=1"),
     # NaN and inf fail the range checks of every float key.
     (["--set", "learning_rate=inf"], "'learning_rate' must be a finite number"),
     (["--set", "critic_learning_rate=-1"], "'critic_learning_rate' must be a positive number"),
@@ -198,10 +200,16 @@ def test_short_run_outputs_resume_and_refusals(tmp_path, capsys):
   perf = json.loads((run / "perf.json").read_text())
   assert perf["chunk_traces"] == 1  # restored state: no retrace
   # Resuming a finished run changes nothing, perf.json included.
-  before = (run / "perf.json").read_text()
+  before = {name: (run / name).read_text() for name in ("perf.json", "config.json")}
   assert cli.main(["--run", str(run), "--resume"]) == 0
   assert "already finished at env step 960" in capsys.readouterr().out
-  assert (run / "perf.json").read_text() == before
+  # A lower budget on a finished run: nothing to do, and its config.json keeps the real one.
+  assert cli.main(["--run", str(run), "--resume", "--steps", "320"]) == 0
+  assert "already finished at env step 960" in capsys.readouterr().out
+  assert {name: (run / name).read_text() for name in before} == before
+  with pytest.raises(SystemExit):  # a resumed run keeps its checkpoint's config
+    cli.main(["--run", str(run), "--resume", "--protocol", "paper"])
+  assert "--protocol paper with --resume" in capsys.readouterr().err
 
   # An episode budget below what the seeds already trained through is refused, and the folder
   # (config.json included) is left as it was.
@@ -428,6 +436,34 @@ def test_val_every_refusals_before_compiling_and_split_warnings(tmp_path, monkey
   assert split_warnings(config.replace(eval_steps=500, val_every=0), car("val"), car()) == []
   with pytest.warns(UserWarning, match="has no validation_overrides"):
     envs.make("tests.probe_env:Probe", {"obs": "sensor"}, validation=True)
+
+
+def test_run_folder_refusals_leave_files_as_they_were(tmp_path, capsys, no_compile):
+  """A file as --run, --resume into a folder that is no run, --protocol on a resumed run: one
+  line each, before the envs are built, and nothing in the way is changed."""
+  afile, other = tmp_path / "afile", tmp_path / "notes"
+  afile.write_text("keep")
+  other.mkdir()
+  (other / "draft.txt").write_text("keep")
+  for argv, message in [
+    (["--run", str(afile)], f"run folder {afile} is a file, not a folder"),
+    (["--run", str(afile), "--resume"], "is a file, not a folder"),
+    (["--run", str(other), "--resume"], f"--resume: {other} is not a run folder"),
+  ]:
+    assert cli.main(PROBE + SMALL + argv) == 1, argv
+    assert message in capsys.readouterr().err, argv
+  assert afile.read_text() == "keep" and (other / "draft.txt").read_text() == "keep"
+  assert sorted(p.name for p in other.iterdir()) == ["draft.txt"]
+
+
+def test_oversized_batch_is_refused_and_leaves_no_run_folder(tmp_path, capsys):
+  run = tmp_path / "run"
+  assert cli.main(PROBE + SMALL + ["--run", str(run), "--set", "batch_size=10000000000"]) == 1
+  err = capsys.readouterr().err
+  assert (
+    "batch_size=10000000000: the sampled transitions" in err and "lower --set batch_size" in err
+  )
+  assert not run.exists()
 
 
 def test_oversized_env_batch_is_refused_before_init(capsys):

@@ -219,6 +219,11 @@ def make_config(args, parser) -> tuple[Config, Path]:
     except checkpoint.RunError as e:
       parser.error(str(e))
     if meta is not None:
+      if args.protocol is not None:
+        parser.error(
+          f"--protocol {args.protocol} with --resume: a resumed run keeps the config of its "
+          "checkpoint (change single keys with --set), or start a new --run with the protocol"
+        )
       base = Config.from_dict(meta["config"])
   env_spec = args.env or base.env
   try:
@@ -268,13 +273,18 @@ def main(argv=None) -> int:
   parser = build_parser()
   args = parser.parse_args(argv)
   config, run_dir = make_config(args, parser)
+  from rsdrl.loop import RunError, prepare_run_dir, run
+
+  try:
+    prepare_run_dir(run_dir, args.resume)  # the folder's refusals, before building the envs
+  except RunError as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 1
   try:
     env, eval_env, val_env = load_envs(config)
   except (ValueError, TypeError) as e:
     parser.error(f"env: {e}")
   import jax
-
-  from rsdrl.loop import RunError, run
 
   devices = config.devices or jax.device_count()
   print(
