@@ -55,8 +55,14 @@ format: $(STAMP)  ## apply the formatter (ruff format, settings in pyproject.tom
 format-check: $(STAMP)  ## fail if any file is not formatted (CI runs this first)
 	$(VENV)/bin/ruff format --check .
 
+# Checked when make reads this file: before the install that the target depends on.
+ifneq ($(filter eval,$(MAKECMDGOALS)),)
+ifeq ($(RUN),)
+$(error make eval needs RUN=<run folder>, e.g. RUN=runs/cpu-sac-sensor)
+endif
+endif
 eval: $(STAMP)  ## evaluate a run on the held-out routes: RUN=runs/...
-	$(PY) -m eval $(if $(RUN),--run $(RUN),$(error make eval needs RUN=<run folder>, e.g. RUN=runs/cpu-sac-sensor))
+	$(PY) -m eval --run $(RUN)
 
 # make table: the parts of Table I still to do (a part whose JSON exists is skipped), then the
 # report. PART=name (repeatable via spaces) picks parts or rows; TIME_LIMIT=seconds bounds the
