@@ -462,8 +462,9 @@ def load_parts(out: Path) -> dict[str, dict]:
       payload = json.loads(p.read_text())
     except (ValueError, UnicodeDecodeError) as e:
       raise ValueError(f"{p}: not a part JSON ({e}); move it out of {folder}") from None
-    missing = sorted({"part", "row", "config", "complete"} - set(payload))
-    if not isinstance(payload, dict) or missing:
+    keys = set(payload) if isinstance(payload, dict) else set()
+    missing = sorted({"part", "row", "config", "complete"} - keys)
+    if missing:
       raise ValueError(
         f"{p}: not a part JSON (lacks {', '.join(missing)}); move it out of {folder}"
       )
@@ -906,7 +907,7 @@ def main(argv=None) -> int:
     description=__doc__,
     formatter_class=argparse.RawDescriptionHelpFormatter,
   )
-  parser.add_argument("--protocol", default="paper", choices=sorted(PROTOCOLS))
+  parser.add_argument("--protocol", choices=sorted(PROTOCOLS), help="default: paper")
   parser.add_argument("--small", action="store_true", help="the tiny CPU protocol (SMALL=1)")
   parser.add_argument("--out", help="output folder (default: docs/results/table1, or a temp dir)")
   parser.add_argument("--runs", default="runs/table1", help="folder of the training runs")
@@ -919,11 +920,11 @@ def main(argv=None) -> int:
   args = parser.parse_args(argv)
   from rsdrl.checkpoint import RunError
 
-  if args.small and "--protocol" in (argv if argv is not None else sys.argv[1:]):
+  if args.small and args.protocol is not None:
     parser.error("--small is the small protocol: give --small or --protocol, not both")
   if args.time_limit is not None and not args.time_limit > 0:
     parser.error(f"--time-limit must be positive seconds, got {args.time_limit}")
-  protocol = PROTOCOLS["small" if args.small else args.protocol]
+  protocol = PROTOCOLS["small" if args.small else args.protocol or "paper"]
   if args.out:
     out = Path(args.out)
   elif protocol["name"] == "paper":

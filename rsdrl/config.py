@@ -208,7 +208,8 @@ PRESET_KEYS = (
 )
 
 
-_MAX_SEED = 2**31 - 1
+# jax.random.PRNGKey keeps 32 bits of a seed: larger ones would alias smaller ones.
+_SEED_LIMIT = 2**32
 
 
 def _validate(config: Config) -> None:
@@ -242,10 +243,10 @@ def _validate(config: Config) -> None:
         raise ValueError(f"config key {name!r} must be in [0, 1], got {value!r}")
       if check == "frac" and not 0.0 < v <= 1.0:
         raise ValueError(f"config key {name!r} must be in (0, 1], got {value!r}")
-  if not config.seed + config.num_seeds <= _MAX_SEED:
+  if not config.seed < _SEED_LIMIT:
     raise ValueError(
-      f"config key 'seed' must be below {_MAX_SEED - config.num_seeds + 1} with num_seeds="
-      f"{config.num_seeds} (a 32-bit seed per vmapped seed), got {config.seed}"
+      f"config key 'seed' must be below 2**32 = {_SEED_LIMIT} (the PRNG key keeps 32 bits of "
+      f"it), got {config.seed}"
     )
   if len(config.block_channels) != len(config.block_strides):
     raise ValueError(

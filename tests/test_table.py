@@ -321,15 +321,16 @@ def test_output_paths_are_checked_before_the_work(tmp_path, capsys):
   (out / "parts").mkdir(parents=True)
   assert table.main(["--small", "--report", "--out", str(out)]) == 2
   assert "no parts done under" in capsys.readouterr().err and not (out / "table1.md").exists()
-  (out / "parts" / "x.json").write_text("{broken")
-  for argv in (["--report"], ["--list"]):
-    assert table.main(["--small", *argv, "--out", str(out)]) == 2
-    assert f"{out / 'parts' / 'x.json'}: not a part JSON" in capsys.readouterr().err
+  for broken in ("{broken", '[{"part": 1}]'):
+    (out / "parts" / "x.json").write_text(broken)
+    for argv in (["--report"], ["--list"]):
+      assert table.main(["--small", *argv, "--out", str(out)]) == 2
+      assert f"{out / 'parts' / 'x.json'}: not a part JSON" in capsys.readouterr().err
   (out / "parts" / "x.json").unlink()
   assert table.main(["--small", "--no-extra", "--part", "sac-sensor-world", "--out", str(out)]) == 2
   assert "extra rows are off: drop --no-extra" in capsys.readouterr().err
   with pytest.raises(SystemExit):
-    table.main(["--small", "--protocol", "paper", "--report"])
+    table.main(["--small", "--protocol=paper", "--report"])
   assert "give --small or --protocol, not both" in capsys.readouterr().err
   assert afile.read_text() == "keep"
 

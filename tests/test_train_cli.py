@@ -73,7 +73,7 @@ def no_compile(monkeypatch):
     (["--env", "tests.probe_env:Nope"], "unknown env 'Nope'"),
     (["--resume"], "--resume needs --run"),
     (["--set", "hidden_sizes=1.5"], "'hidden_sizes' must be whole numbers, got (1.5,)"),
-    (["--seed", str(2**31)], "'seed' must be below 2147483647 with num_seeds=1"),
+    (["--seed", str(2**32)], "'seed' must be below 2**32 = 4294967296"),
     # NaN and inf fail the range checks of every float key.
     (["--set", "learning_rate=inf"], "'learning_rate' must be a finite number"),
     (["--set", "critic_learning_rate=-1"], "'critic_learning_rate' must be a positive number"),
