@@ -52,7 +52,7 @@ def main(argv=None):
     parser.error("nothing to evaluate: give --run RUN (repeatable) and/or --reference")
   if args.routes <= 0:
     parser.error(f"--routes must be positive, got {args.routes}")
-  from eval.provenance import output_problem
+  from eval.provenance import output_problem, write_atomic
   from rsdrl import checkpoint
 
   for flag, path in (("--table", args.table), ("--json", args.json)):
@@ -117,9 +117,7 @@ def main(argv=None):
       )
   if args.table:
     Path(args.table).parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(args.table + ".tmp")
-    tmp.write_text(evaluate.markdown_table(results))
-    tmp.replace(args.table)
+    write_atomic(args.table, evaluate.markdown_table(results))
     print(f"wrote {args.table}")
   if args.json:
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)

@@ -774,9 +774,7 @@ def main(argv=None) -> dict:
 
   def save():
     os.makedirs(os.path.dirname(partial) or ".", exist_ok=True)
-    with open(partial + ".tmp", "w") as f:
-      json.dump(out, f, indent=2)
-    os.replace(partial + ".tmp", partial)
+    provenance.write_atomic(partial, json.dumps(out, indent=2))
 
   for obs in args.obs if "updates" in args.sections else []:
     spec = obs_spec(obs, args.image_size)

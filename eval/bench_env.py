@@ -33,7 +33,6 @@ import jax.numpy as jnp
 import envs
 from eval import provenance
 from eval.bench import machine_info
-from eval.provenance import output_problem
 from rsdrl import train
 
 
@@ -179,17 +178,9 @@ def main(argv=None):
     values = getattr(args, name)
     if any(v <= 0 for v in (values if isinstance(values, list) else [values])):
       parser.error(f"--{name} must be positive, got {values}")
-  path = args.out if args.out.endswith(".json") else None
-  problem = (
-    output_problem(path)
-    if path
-    else (
-      f"{args.out} is a file; expected a folder or a .json path"
-      if os.path.isfile(args.out)
-      else output_problem(os.path.join(args.out, "bench_env.json"))
-    )
-  )
-  if problem:
+  # A folder's check is that of a file in it (an existing file as the folder is refused there).
+  target = args.out if args.out.endswith(".json") else os.path.join(args.out, "bench_env.json")
+  if problem := provenance.output_problem(target):
     parser.error(f"--out {args.out}: {problem}")
   info = machine_info()
   results = []
@@ -222,9 +213,8 @@ def main(argv=None):
   else:
     os.makedirs(args.out, exist_ok=True)
     path = os.path.join(args.out, f"bench_env_{info['backend']}.json")
-  with open(path + ".tmp", "w") as f:
-    json.dump({"machine": info, "settings": vars(args), "results": results}, f, indent=2)
-  os.replace(path + ".tmp", path)
+  payload = {"machine": info, "settings": vars(args), "results": results}
+  provenance.write_atomic(path, json.dumps(payload, indent=2))
   print(f"wrote {path}")
 
 

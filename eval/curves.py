@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.provenance import RESULTS
+from eval.provenance import RESULTS, output_problem
 
 
 def _is_number(row: dict, key: str) -> bool:
@@ -208,8 +208,6 @@ def main(argv=None) -> int:
   ]
   if not paths:
     p.error("give at least one --run or --metrics")
-  from eval.provenance import output_problem
-
   if Path(args.out).suffix.lower() not in (".png", ".pdf", ".svg"):
     p.error(f"--out {args.out}: expected a .png, .pdf or .svg file path")
   if problem := output_problem(args.out):

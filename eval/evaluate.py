@@ -26,6 +26,7 @@ import numpy as np
 
 import envs
 from envs import track as track_lib
+from eval import provenance
 
 ROUTE_SEED = 2023
 NUM_ROUTES = 25
@@ -279,6 +280,4 @@ def markdown_table(rows: list[tuple[str, dict]]) -> str:
 
 
 def write_json(path: Path, payload: dict) -> None:
-  tmp = path.with_suffix(path.suffix + ".tmp")
-  tmp.write_text(json.dumps(payload, indent=2))
-  tmp.replace(path)
+  provenance.write_atomic(path, json.dumps(payload, indent=2))

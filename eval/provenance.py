@@ -29,6 +29,15 @@ def commit(short: bool = True) -> str:
   return head + ("+dirty" if dirty else "") if head else "unknown"
 
 
+def write_atomic(path, text: str) -> None:
+  """Writes ``text`` to ``path`` through a temporary file beside it: a reader (or a command
+  killed midway) sees the old file or the new one, never a part of it."""
+  path = Path(path)
+  tmp = path.with_name(path.name + ".tmp")
+  tmp.write_text(text)
+  tmp.replace(path)
+
+
 def output_problem(path) -> str | None:
   """Why a result file cannot be written at ``path``, or None. The commands check their output
   paths with this before any compile, so that a bad path never costs a finished measurement."""

@@ -882,9 +882,10 @@ def run_table(
   start = time.perf_counter()
   done = load_parts(out)
   check_not_stale(protocol, out, done)
-  todo = [p for p in parts(protocol, extra) if only is None or p.name in only or p.row.name in only]
+  candidates = parts(protocol, extra)
+  todo = [p for p in candidates if only is None or p.name in only or p.row.name in only]
   if only:
-    known = {p.name for p in parts(protocol, extra)} | {p.row.name for p in parts(protocol, extra)}
+    known = {p.name for p in candidates} | {p.row.name for p in candidates}
     unknown = sorted(set(only) - known)
     if unknown:
       also = "" if extra else " (extra rows are off: drop --no-extra)"
