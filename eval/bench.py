@@ -197,6 +197,18 @@ def bench_update(args, algo: str, obs: str, batch: int, variant: str, buffer, sp
     jax.block_until_ready((state, loss))
     times.append((time.perf_counter() - t0) / args.updates)
   per_update = float(np.median(times))
+  prof = None
+  if args.profile:
+    from eval.profile import profile_calls
+
+    carry = {"state": state}
+
+    def one():
+      carry["state"], loss_ = compiled(carry["state"], buffer, keys[0])
+      return loss_
+
+    prof = profile_calls(one, args.profile)
+    state = carry["state"]
   c = cost(compiled)
   fl = floors(c["flops"], c["bytes_accessed"])
   return {
@@ -216,6 +228,7 @@ def bench_update(args, algo: str, obs: str, batch: int, variant: str, buffer, sp
     **c,
     **fl,
     "floor_fraction": (fl["floor_ms"] / (per_update * 1e3)) if fl["floor_ms"] else None,
+    "profile": prof,
   }
 
 
@@ -606,6 +619,13 @@ def parse_args(argv=None):
   p.add_argument("--image-size", type=int, default=None)
   p.add_argument("--updates", type=int, default=None, help="timed calls per repeat")
   p.add_argument("--repeats", type=int, default=3)
+  p.add_argument(
+    "--profile",
+    type=int,
+    default=0,
+    metavar="N",
+    help="also trace N updates of each case with jax.profiler: kernels, busy time, gaps",
+  )
   p.add_argument("--buffer-capacity", type=int, default=None)
   p.add_argument("--memory-capacity", type=int, default=None)
   p.add_argument("--memory-envs", type=int, default=None)
@@ -734,7 +754,9 @@ def parse_args(argv=None):
   # Every number and path is checked here, before the first section compiles anything.
   for name, value in sorted(vars(args).items()):
     values = value if isinstance(value, list) else [value]
-    least = 0 if name in ("sbs_episode_length", "sbs_learning_starts") else 1  # 0: the default
+    least = (
+      0 if name in ("sbs_episode_length", "sbs_learning_starts", "profile") else 1
+    )  # 0: the default
     if any(isinstance(v, int) and not isinstance(v, bool) and v < least for v in values):
       p.error(f"--{name.replace('_', '-')} must be at least {least}, got {value}")
   if "time_to_agent" in args.sections:

@@ -14,7 +14,7 @@ def test_bench_tiny_writes_the_schema(tmp_path):
   # shared 2-core CPU; `make bench` runs it).
   out = bench.main(
     ["--tiny", "--obs", "sensor", "--algos", "sac", "--variants", "baseline", "fast"]
-    + ["--loop-obs", "--out", str(path)]
+    + ["--loop-obs", "--profile", "2", "--out", str(path)]
   )
   data = json.loads(path.read_text())
   assert data == json.loads(json.dumps(out))
@@ -49,10 +49,61 @@ def test_bench_tiny_writes_the_schema(tmp_path):
       "optimizer_bytes",
     } <= set(r)
     assert r["finite"] and r["ms_per_update"] > 0 and r["network_bytes"] > 0
+    prof = r["profile"]  # a jax.profiler trace of 2 updates, read back (host threads on a CPU)
+    assert prof["calls"] == 2 and prof["kernels_per_call"] > 0, prof
+    assert 0 < prof["busy_ms_per_call"] <= prof["wall_ms_per_call"] * 1.05
+    assert sum(k["count_per_call"] for k in prof["by_kind"].values()) == prof["kernels_per_call"]
+    assert prof["top"] and prof["top"][0]["ms_per_call"] >= prof["top"][-1]["ms_per_call"]
   assert data["updates"][1]["options"]["compute_dtype"] == "bfloat16"
   (mem,) = data["memory"]
   assert mem["estimate_bytes"] > 0 and mem["array_bytes"] >= mem["estimate_bytes"] * 0.9
   assert data["loop"] == []
+
+
+def test_trace_summary_against_hand_values():
+  """Two calls' kernels on one GPU stream (one overlap), a derived XLA Ops line that repeats
+  them and must not count twice, and a host thread that is not the device."""
+  from eval.profile import summarize_trace
+
+  meta = [
+    {"ph": "M", "pid": 1, "name": "process_name", "args": {"name": "/device:GPU:0"}},
+    {"ph": "M", "pid": 1, "tid": 7, "name": "thread_name", "args": {"name": "Stream #7(Compute)"}},
+    {"ph": "M", "pid": 1, "tid": 8, "name": "thread_name", "args": {"name": "XLA Ops"}},
+    {"ph": "M", "pid": 2, "name": "process_name", "args": {"name": "/host:CPU"}},
+    {"ph": "M", "pid": 2, "tid": 1, "name": "thread_name", "args": {"name": "python"}},
+  ]
+  x = lambda tid, pid, name, ts, dur: {
+    "ph": "X",
+    "pid": pid,
+    "tid": tid,
+    "name": name,
+    "ts": ts,
+    "dur": dur,
+  }
+  kernels = [
+    x(7, 1, "sm90_xmma_fprop_implicit_gemm_bf16", 0, 100),  # a convolution
+    x(7, 1, "loop_add_fusion", 50, 100),  # overlaps the first by 50 us
+    x(7, 1, "nvjet_hsh_gemm", 400, 300),  # a matrix product
+    x(7, 1, "loop_add_fusion", 1000, 100),
+  ]
+  events = meta + kernels + [x(8, 1, "fusion.1", 0, 900), x(1, 2, "PjitFunction", 0, 2000)]
+  s = summarize_trace(events, calls=2, wall_s=0.004)
+  assert s["source"] == "device streams" and s["threads"] == ["Stream #7(Compute)"]
+  assert s["kernels_per_call"] == 2.0
+  # busy: [0, 150] + [400, 700] + [1000, 1100] = 550 us over 2 calls; kernels sum to 600 us.
+  assert s["busy_ms_per_call"] == pytest.approx(0.275)
+  assert s["kernel_ms_per_call"] == pytest.approx(0.3)
+  assert s["wall_ms_per_call"] == pytest.approx(2.0)
+  assert s["gap_ms_per_call"] == pytest.approx(2.0 - 0.275)
+  assert s["by_kind"]["convolution"] == {"count_per_call": 0.5, "ms_per_call": 0.05}
+  assert s["by_kind"]["matmul"]["ms_per_call"] == pytest.approx(0.15)
+  assert s["by_kind"]["other"] == {"count_per_call": 1.0, "ms_per_call": 0.1}
+  assert [t["name"] for t in s["top"]] == [
+    "nvjet_hsh_gemm",
+    "loop_add_fusion",
+    "sm90_xmma_fprop_implicit_gemm_bf16",
+  ]
+  assert s["top"][1]["count_per_call"] == 1.0 and s["top"][1]["mean_us"] == 100.0
 
 
 RUN_KEYS = {
