@@ -76,7 +76,7 @@ _CASES = {
 }
 
 
-def bench_case(case: str, batch: int, steps: int, size: int) -> dict:
+def bench_case(case: str, batch: int, steps: int, size: int, profile: int = 0) -> dict:
   name, obs, extra = _CASES[case]
   env = envs.make(name, {"obs": obs, "image_height": size, "image_width": size, **extra})
   bare = env.unwrapped
@@ -97,6 +97,7 @@ def bench_case(case: str, batch: int, steps: int, size: int) -> dict:
       return jax.lax.scan(lambda d, _: (vmap(physics)(d), None), d, None, length=steps)[0]
 
     seconds = _time(run, state.pipeline_state)
+    arg = state.pipeline_state
   elif case.startswith("camera"):
     if case.startswith("camera_cast"):
 
@@ -123,6 +124,7 @@ def bench_case(case: str, batch: int, steps: int, size: int) -> dict:
       return jax.lax.scan(body, jnp.float32(0), jnp.arange(steps, dtype=jnp.float32))[0]
 
     seconds = _time(run, state)
+    arg = state
   else:
 
     @jax.jit
@@ -130,6 +132,13 @@ def bench_case(case: str, batch: int, steps: int, size: int) -> dict:
       return jax.lax.scan(lambda s, _: (vmap(env.step)(s, action), None), s, None, length=steps)[0]
 
     seconds = _time(run, state)
+    arg = state
+  prof = None
+  if profile:
+    from eval.profile import profile_calls
+
+    # Per env step of the scan: `calls` units are calls x steps vectorised steps of `batch` envs.
+    prof = profile_calls(lambda: run(arg), profile, units_per_call=steps)
   return {
     "case": case,
     "env": name,
@@ -141,6 +150,7 @@ def bench_case(case: str, batch: int, steps: int, size: int) -> dict:
     "seconds": seconds,
     "env_steps_per_s": batch * steps / seconds,
     "ms_per_step": seconds * 1e3 / steps,
+    "profile": prof,
   }
 
 
@@ -169,6 +179,13 @@ def main(argv=None):
     ],
   )
   parser.add_argument(
+    "--profile",
+    type=int,
+    default=0,
+    metavar="N",
+    help="also trace N calls of each case with jax.profiler (figures per vectorised step)",
+  )
+  parser.add_argument(
     "--out",
     default=str(provenance.RESULTS),
     help="folder for bench_env_<backend>.json, or a .json path",
@@ -178,6 +195,8 @@ def main(argv=None):
     values = getattr(args, name)
     if any(v <= 0 for v in (values if isinstance(values, list) else [values])):
       parser.error(f"--{name} must be positive, got {values}")
+  if args.profile < 0:
+    parser.error(f"--profile must be 0 (off) or a number of calls, got {args.profile}")
   # A folder's check is that of a file in it (an existing file as the folder is refused there).
   target = args.out if args.out.endswith(".json") else os.path.join(args.out, "bench_env.json")
   if problem := provenance.output_problem(target):
@@ -186,7 +205,7 @@ def main(argv=None):
   results = []
   for batch in args.batch:
     for case in args.cases:
-      r = bench_case(case, batch, args.steps, args.size)
+      r = bench_case(case, batch, args.steps, args.size, args.profile)
       results.append(r)
       print(
         f"{case:24s} batch {batch:6d}: {r['env_steps_per_s']:12,.0f} env steps/s "

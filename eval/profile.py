@@ -9,6 +9,12 @@ launch and dispatch overhead, host work), the number of kernels, and the kernels
 kind (convolution, matrix product, copy, other fusions) and by name, largest first.
 
     python -m eval.bench --sections updates --profile 10 ...   # a `profile` per update case
+    python -m eval.bench_env --cases physics fusion --profile 1 ...   # per vectorised env step
+
+Tracing slows what it traces (every kernel is an event; on a CPU, where XLA runs thousands of
+small thunks per env step, by several times), so the trace's own wall clock is not the timing:
+compare its busy and gap shares, and read speed from the untraced timing beside it. On a CPU the
+thunks of a `while` loop are nested in its event, so the kernel sum there counts some twice.
 """
 
 from __future__ import annotations
@@ -129,8 +135,10 @@ def read_trace(folder: str) -> list[dict]:
   return data["traceEvents"] if isinstance(data, dict) else data
 
 
-def profile_calls(fn, calls: int, top: int = 15) -> dict:
-  """Traces `calls` calls of `fn` (already compiled and warm; it returns arrays to wait on)."""
+def profile_calls(fn, calls: int, top: int = 15, units_per_call: int = 1) -> dict:
+  """Traces `calls` calls of `fn` (already compiled and warm; it returns arrays to wait on).
+
+  The figures are per unit, `units_per_call` units per call (e.g. the env steps of a scan)."""
   with tempfile.TemporaryDirectory() as folder:
     with jax.profiler.trace(folder, create_perfetto_trace=True):
       t0 = time.perf_counter()
@@ -143,4 +151,4 @@ def profile_calls(fn, calls: int, top: int = 15) -> dict:
       events = read_trace(folder)
     except (RuntimeError, OSError, ValueError) as e:
       return {"error": str(e), "calls": calls, "wall_ms_per_call": wall / calls * 1e3}
-  return summarize_trace(events, calls, wall, top)
+  return {**summarize_trace(events, calls * units_per_call, wall, top), "traced_calls": calls}
