@@ -28,6 +28,22 @@ from eval.provenance import RESULTS
 
 # name: (JSON file, module, arguments, estimated seconds on one H100 / H200, compile included)
 PARTS = {
+  # Where the update's time goes (eval/profile.py): a jax.profiler trace of 10 SAC fusion
+  # updates (64x64 RGB-D, batch 512) in float32 and with the `fast` learner.
+  "profile": (
+    "bench_gpu_profile.json",
+    "eval.bench",
+    ["--sections", "updates", "--algos", "sac", "--obs", "fusion", "--batch", "512"]
+    + ["--variants", "baseline", "fast", "--sweep-batch", "--profile", "10"],
+    100,
+  ),
+  # The same for one scan of 50 env steps at 16,384 envs: physics alone and the fusion step.
+  "env_profile": (
+    "bench_env_gpu_profile.json",
+    "eval.bench_env",
+    ["--batch", "16384", "--steps", "50", "--cases", "physics", "fusion", "--profile", "1"],
+    80,
+  ),
   "time_to_agent": (
     "bench_gpu_time_to_agent.json",
     "eval.bench",

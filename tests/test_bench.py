@@ -318,3 +318,17 @@ def test_bench_plots_from_json(tmp_path, capsys):
   with pytest.raises(SystemExit):
     bench_plots.main(["--env", str(tmp_path / "none.json"), "--learner"])
   assert "no such file" in capsys.readouterr().err
+
+
+def test_bench_plan_parts_parse(tmp_path):
+  """Every `make bench-gpu` part of eval.bench is a command its parser accepts (no compile)."""
+  from eval import bench_plan
+
+  for name, (file, module, argv, _) in bench_plan.PARTS.items():
+    if module == "eval.bench":
+      args = bench.parse_args(argv + ["--out", str(tmp_path / file)])
+      assert args.out.endswith(file), name
+  assert (
+    bench.parse_args(bench_plan.PARTS["profile"][2] + ["--out", str(tmp_path / "p.json")]).profile
+    == 10
+  )
