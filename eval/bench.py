@@ -59,6 +59,12 @@ VARIANTS = {
   "reuse": {"reuse_critic_features": True},
   "bf16_fused": {"compute_dtype": "bfloat16", "fused_critics": True},
   "fast": {"compute_dtype": "bfloat16", "fused_critics": True, "reuse_critic_features": True},
+  "fast_flat": {
+    "compute_dtype": "bfloat16",
+    "fused_critics": True,
+    "reuse_critic_features": True,
+    "flat_optimizer": True,
+  },
   "fast_concat": {
     "compute_dtype": "bfloat16",
     "fused_critics": True,

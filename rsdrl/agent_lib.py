@@ -30,12 +30,16 @@ class LearnerOptions(NamedTuple):
     critic loss's encoder features of ``obs`` under stop_gradient (one joint gradient step);
     exact for that update order (brax's), a change of order against the default.
   concat_actor_obs: the actor runs once on concat(obs, next_obs) (same params, one batch).
+  flat_optimizer: each network's Adam (and gradient clip) runs on one flat vector of all its
+    params (`optax.flatten`) instead of one update per leaf: fewer, larger kernels; the same
+    arithmetic per element (the clip's global norm summed in another order).
   """
 
   compute_dtype: str = "float32"
   fused_critics: bool = False
   reuse_critic_features: bool = False
   concat_actor_obs: bool = False
+  flat_optimizer: bool = False
 
 
 def learner_options(config) -> LearnerOptions:
@@ -51,10 +55,13 @@ def learner_options(config) -> LearnerOptions:
   return opts
 
 
-def make_optimizer(lr: float, max_grad_norm: float) -> optax.GradientTransformation:
+def make_optimizer(
+  lr: float, max_grad_norm: float, flat: bool = False
+) -> optax.GradientTransformation:
+  tx = optax.adam(lr)
   if max_grad_norm > 0:
-    return optax.chain(optax.clip_by_global_norm(max_grad_norm), optax.adam(lr))
-  return optax.adam(lr)
+    tx = optax.chain(optax.clip_by_global_norm(max_grad_norm), tx)
+  return optax.flatten(tx) if flat else tx
 
 
 def copy_tree(tree):

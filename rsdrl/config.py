@@ -128,6 +128,7 @@ class Config:
     False, "actor loss against the pre-update critics, reusing their features (brax's order)"
   )
   concat_actor_obs: bool = _key(False, "the actor on obs and next_obs in one batch (exact)")
+  flat_optimizer: bool = _key(False, "Adam on one flat vector per network (optax.flatten)")
 
   # Replay.
   replay_capacity: Optional[int] = _key(None, "replay transitions over all envs of a seed", "pos")

@@ -57,8 +57,8 @@ def init(key: jax.Array, obs_example, action_size: int, config) -> DDPGState:
   k_actor, k_critic = jax.random.split(key)
   critic_params = networks.critic_init(k_critic, obs_example)
   actor_params = networks.actor_init(k_actor, obs_example)
-  actor_tx = make_optimizer(config.learning_rate, config.max_grad_norm)
-  critic_tx = make_optimizer(config.critic_lr, config.max_grad_norm)
+  actor_tx = make_optimizer(config.learning_rate, config.max_grad_norm, opts.flat_optimizer)
+  critic_tx = make_optimizer(config.critic_lr, config.max_grad_norm, opts.flat_optimizer)
   return DDPGState(
     actor_params=actor_params,
     critic_params=critic_params,

@@ -72,8 +72,8 @@ def init(key: jax.Array, obs_example, action_size: int, config) -> SACState:
   k_actor, k_critic = jax.random.split(key)
   critic_params = networks.critic_init(k_critic, obs_example)
   actor_params = networks.actor_init(k_actor, obs_example)
-  actor_tx = make_optimizer(config.learning_rate, config.max_grad_norm)
-  critic_tx = make_optimizer(config.critic_lr, config.max_grad_norm)
+  actor_tx = make_optimizer(config.learning_rate, config.max_grad_norm, opts.flat_optimizer)
+  critic_tx = make_optimizer(config.critic_lr, config.max_grad_norm, opts.flat_optimizer)
   alpha_tx = optax.adam(config.alpha_lr)
   log_alpha = jnp.asarray(jnp.log(config.init_alpha), jnp.float32)
   return SACState(

@@ -236,6 +236,27 @@ def test_fused_critics_update_matches_per_critic_update(algo, sac_state, ddpg_st
   _assert_trees_close(m, m_f)
 
 
+@pytest.mark.parametrize("algo", ["sac", "ddpg"])
+def test_flat_optimizer_update_matches_per_leaf_adam(algo, sac_state, ddpg_state):
+  """optax.flatten: the same Adam step on one vector (the state is all zeros before the first
+  step in both layouts, so the flat state is the per-leaf one concatenated)."""
+  agent, state = (sac, sac_state) if algo == "sac" else (ddpg, ddpg_state)
+  config = agent_lib.with_options(state.config, flat_optimizer=True)
+  flat = agent.init(jax.random.PRNGKey(1), jnp.zeros((1, S)), 2, config)
+  flat = flat.replace(
+    **{k: getattr(state, k) for k in vars(state) if k.endswith("params")},
+    actor_opt_state=flat.actor_tx.init(state.actor_params),
+    critic_opt_state=flat.critic_tx.init(state.critic_params),
+  )
+  assert len(jax.tree.leaves(flat.critic_opt_state)) < len(jax.tree.leaves(state.critic_opt_state))
+  batch, key = make_batch(), jax.random.PRNGKey(4)
+  new, m = jax.jit(agent.update)(state, batch, key)
+  new_f, m_f = jax.jit(agent.update)(flat, batch, key)
+  for k in ("actor_params", "critic_params"):
+    _assert_trees_close(getattr(new, k), getattr(new_f, k))
+  _assert_trees_close(m, m_f)
+
+
 def test_default_options_are_the_original_path(sac_state):
   assert agent_lib.learner_options(CONFIG) == agent_lib.LearnerOptions()
   assert agent_lib.learner_options(CONFIG).compute_dtype == "float32"
