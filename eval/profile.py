@@ -32,13 +32,13 @@ import jax
 
 # Kernel kinds by name (cuDNN / cuBLAS / CUTLASS / XLA's own kernels; XLA CPU thunk names).
 _KINDS = (
-  ("convolution", re.compile(r"conv|cudnn|implicit_gemm|wgrad|dgrad|fprop", re.I)),
-  ("matmul", re.compile(r"gemm|cublas|cutlass|nvjet|dot|matmul", re.I)),
-  ("copy", re.compile(r"memcpy|memset|copy|transpose", re.I)),
+  ("convolution", re.compile(r"conv|cudnn|implicit_gemm|wgrad|dgrad|fprop", re.IGNORECASE)),
+  ("matmul", re.compile(r"gemm|cublas|cutlass|nvjet|dot|matmul", re.IGNORECASE)),
+  ("copy", re.compile(r"memcpy|memset|copy|transpose", re.IGNORECASE)),
 )
 # Device threads that repeat the streams' kernels as XLA ops or modules (derived lines).
-_DERIVED = re.compile(r"XLA Ops|XLA Modules|Steps|TensorFlow|Framework|Source", re.I)
-_HOST_SKIP = re.compile(r"^python$|PjRtCpuClient|^\$", re.I)
+_DERIVED = re.compile(r"XLA Ops|XLA Modules|Steps|TensorFlow|Framework|Source", re.IGNORECASE)
+_HOST_SKIP = re.compile(r"^python$|PjRtCpuClient|^\$", re.IGNORECASE)
 # Host events that enclose the thunks (or mark their ends) rather than being one.
 _HOST_WRAPPERS = re.compile(r"ThunkExecutor|ThreadpoolListener|^end: ")
 
@@ -127,7 +127,9 @@ def summarize_trace(events: list[dict], calls: int, wall_s: float, top: int = 15
 
 
 def read_trace(folder: str) -> list[dict]:
-  files = glob.glob(os.path.join(folder, "**", "perfetto_trace.json.gz"), recursive=True)
+  """The trace's events: jaxlib's Perfetto JSON, else the profiler's own `*.trace.json.gz`."""
+  find = lambda pattern: glob.glob(os.path.join(folder, "**", pattern), recursive=True)
+  files = find("perfetto_trace.json.gz") or find("*.trace.json.gz")
   if not files:
     raise RuntimeError(f"jax.profiler wrote no perfetto_trace.json.gz under {folder}")
   with gzip.open(max(files, key=os.path.getmtime), "rt") as f:
@@ -139,16 +141,19 @@ def profile_calls(fn, calls: int, top: int = 15, units_per_call: int = 1) -> dic
   """Traces `calls` calls of `fn` (already compiled and warm; it returns arrays to wait on).
 
   The figures are per unit, `units_per_call` units per call (e.g. the env steps of a scan)."""
+  wall = None
   with tempfile.TemporaryDirectory() as folder:
-    with jax.profiler.trace(folder, create_perfetto_trace=True):
-      t0 = time.perf_counter()
-      out = None
-      for _ in range(calls):
-        out = fn()
-      jax.block_until_ready(out)
-      wall = time.perf_counter() - t0
+    # A profiler that fails (no CUPTI, another jaxlib) costs the reading, not the bench run.
     try:
+      with jax.profiler.trace(folder, create_perfetto_trace=True):
+        t0 = time.perf_counter()
+        out = None
+        for _ in range(calls):
+          out = fn()
+        jax.block_until_ready(out)
+        wall = time.perf_counter() - t0
       events = read_trace(folder)
-    except (RuntimeError, OSError, ValueError) as e:
-      return {"error": str(e), "calls": calls, "wall_ms_per_call": wall / calls * 1e3}
+    except Exception as e:  # noqa: BLE001 - any profiler failure is recorded, not raised
+      ms = None if wall is None else wall / calls * 1e3
+      return {"error": f"{type(e).__name__}: {e}", "calls": calls, "wall_ms_per_call": ms}
   return {**summarize_trace(events, calls * units_per_call, wall, top), "traced_calls": calls}
