@@ -41,6 +41,7 @@ import functools
 import json
 import os
 import platform
+import sys
 import time
 from importlib import metadata
 
@@ -213,7 +214,7 @@ def bench_update(args, algo: str, obs: str, batch: int, variant: str, buffer, sp
       carry["state"], loss_ = compiled(carry["state"], buffer, keys[0])
       return loss_
 
-    prof = profile_calls(one, args.profile)
+    prof = profile_calls(one, args.profile, unit="update")
     state = carry["state"]
   c = cost(compiled)
   fl = floors(c["flops"], c["bytes_accessed"])
@@ -783,6 +784,9 @@ def _fmt(x, spec):
 
 
 def main(argv=None) -> dict:
+  from eval.profile import keep_command_buffers
+
+  keep_command_buffers(sys.argv[1:] if argv is None else argv)  # before jax's backend is up
   args = parse_args(argv)
   info = machine_info()
   card = info["device"]

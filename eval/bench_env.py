@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 
 import jax
@@ -138,7 +139,7 @@ def bench_case(case: str, batch: int, steps: int, size: int, profile: int = 0) -
     from eval.profile import profile_calls
 
     # Per env step of the scan: `calls` units are calls x steps vectorised steps of `batch` envs.
-    prof = profile_calls(lambda: run(arg), profile, units_per_call=steps)
+    prof = profile_calls(lambda: run(arg), profile, units_per_call=steps, unit="env step")
   return {
     "case": case,
     "env": name,
@@ -155,6 +156,9 @@ def bench_case(case: str, batch: int, steps: int, size: int, profile: int = 0) -
 
 
 def main(argv=None):
+  from eval.profile import keep_command_buffers
+
+  keep_command_buffers(sys.argv[1:] if argv is None else argv)  # before jax's backend is up
   parser = argparse.ArgumentParser(
     description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
   )

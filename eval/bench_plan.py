@@ -29,12 +29,13 @@ from eval.provenance import RESULTS
 # name: (JSON file, module, arguments, estimated seconds on one H100 / H200, compile included)
 PARTS = {
   # Where the update's time goes (eval/profile.py): a jax.profiler trace of 10 SAC fusion
-  # updates (64x64 RGB-D, batch 512) in float32 and with the `fast` learner.
+  # updates (64x64 RGB-D, batch 512) in float32, with the `fast` learner and with `fast_flat`.
+  # eval.bench keeps XLA's command buffers on while it traces (eval.profile.keep_command_buffers).
   "profile": (
     "bench_gpu_profile.json",
     "eval.bench",
     ["--sections", "updates", "--algos", "sac", "--obs", "fusion", "--batch", "512"]
-    + ["--variants", "baseline", "fast", "--sweep-batch", "--profile", "10"],
+    + ["--variants", "baseline", "fast", "fast_flat", "--sweep-batch", "--profile", "10"],
     100,
   ),
   # The same for one scan of 50 env steps at 16,384 envs: physics alone and the fusion step.

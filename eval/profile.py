@@ -31,16 +31,41 @@ import time
 import jax
 
 # Kernel kinds by name (cuDNN / cuBLAS / CUTLASS / XLA's own kernels; XLA CPU thunk names).
+# "conv" but not "convert" (the dtype casts of the bf16 variants).
 _KINDS = (
-  ("convolution", re.compile(r"conv|cudnn|implicit_gemm|wgrad|dgrad|fprop", re.IGNORECASE)),
+  ("convolution", re.compile(r"conv(?!ert)|cudnn|implicit_gemm|wgrad|dgrad|fprop", re.IGNORECASE)),
   ("matmul", re.compile(r"gemm|cublas|cutlass|nvjet|dot|matmul", re.IGNORECASE)),
   ("copy", re.compile(r"memcpy|memset|copy|transpose", re.IGNORECASE)),
 )
 # Device threads that repeat the streams' kernels as XLA ops or modules (derived lines).
 _DERIVED = re.compile(r"XLA Ops|XLA Modules|Steps|TensorFlow|Framework|Source", re.IGNORECASE)
-_HOST_SKIP = re.compile(r"^python$|PjRtCpuClient|^\$", re.IGNORECASE)
 # Host events that enclose the thunks (or mark their ends) rather than being one.
-_HOST_WRAPPERS = re.compile(r"ThunkExecutor|ThreadpoolListener|^end: ")
+_HOST_WRAPPERS = re.compile(r"ThunkExecutor|ThreadpoolListener|^end: |^\$")
+# XLA runs a traced program kernel by kernel unless told to keep its CUDA graphs (command
+# buffers), which halve the update here (docs/perf_notes.md): a trace without this flag times
+# another program than the untraced one.
+COMMAND_BUFFER_FLAG = "--xla_enable_command_buffers_during_profiling=true"
+
+
+def keep_command_buffers(argv) -> bool:
+  """Adds COMMAND_BUFFER_FLAG to XLA_FLAGS when `argv` asks for a profile (`--profile N`, N > 0)
+  and jax's backends are not yet up (XLA reads its flags then). True if it takes effect."""
+  from jax._src import xla_bridge
+
+  wanted = False
+  for i, a in enumerate(argv):
+    value = a.split("=", 1)[1] if a.startswith("--profile=") else None
+    if a == "--profile" and i + 1 < len(argv):
+      value = argv[i + 1]
+    if value is not None:
+      wanted = value.strip().lstrip("-").isdigit() and int(value) > 0
+  flags = os.environ.get("XLA_FLAGS", "")
+  if COMMAND_BUFFER_FLAG in flags:
+    return True
+  if not wanted or xla_bridge.backends_are_initialized():
+    return False
+  os.environ["XLA_FLAGS"] = f"{flags} {COMMAND_BUFFER_FLAG}".strip()
+  return True
 
 
 def kind(name: str) -> str:
@@ -62,31 +87,61 @@ def _union(intervals) -> float:
   return total
 
 
-def summarize_trace(events: list[dict], calls: int, wall_s: float, top: int = 15) -> dict:
-  """Per-call figures from Perfetto trace events (microsecond `ts` / `dur`)."""
+def _leaves(events: list[dict]) -> list[dict]:
+  """The events with no other event of their thread inside them (a `while` thunk on a CPU
+  encloses its body's thunks: only the body counts)."""
+  by_thread = collections.defaultdict(list)
+  for e in events:
+    by_thread[(e.get("pid"), e.get("tid"))].append(e)
+  leaves = []
+  for evs in by_thread.values():
+    evs.sort(key=lambda e: (e["ts"], -e["dur"]))
+    stack, parent = [], set()
+    for i, e in enumerate(evs):
+      while stack and evs[stack[-1]]["ts"] + evs[stack[-1]]["dur"] <= e["ts"]:
+        stack.pop()
+      if stack and e["ts"] + e["dur"] <= evs[stack[-1]]["ts"] + evs[stack[-1]]["dur"]:
+        parent.add(stack[-1])
+      stack.append(i)
+    leaves += [e for i, e in enumerate(evs) if i not in parent]
+  return leaves
+
+
+def summarize_trace(
+  events: list[dict], units: int, wall_s: float, top: int = 15, unit: str = "call", device=None
+) -> dict:
+  """Figures per unit (a call, or an env step of one) from trace events (microsecond `ts` /
+  `dur`). `device`: whether a device's kernels are expected (default: the backend is no CPU);
+  a trace without them is an error then, not host events read as kernels."""
   procs, threads = {}, {}
   for e in events:
     if e.get("ph") == "M" and e.get("name") == "process_name":
       procs[e["pid"]] = e["args"]["name"]
     elif e.get("ph") == "M" and e.get("name") == "thread_name":
       threads[(e["pid"], e.get("tid"))] = e["args"]["name"]
-  device = {p for p, n in procs.items() if n.startswith("/device:")}
-  if device:
+  devices = {p for p, n in procs.items() if n.startswith("/device:")}
+  if device is None:
+    device = jax.default_backend() != "cpu"
+  if devices:
     source = "device streams"
-    keep = {k for k, n in threads.items() if k[0] in device and not _DERIVED.search(n)}
+    keep = {k for k, n in threads.items() if k[0] in devices and not _DERIVED.search(n)}
     streams = {k for k in keep if "stream" in threads[k].lower()}
     keep = streams or keep  # the streams' own lines where the trace names them
+  elif device:
+    return {"error": "the trace has no device kernels (CUPTI missing?)", "unit": unit}
   else:
-    source = "host executor threads (no device in the trace)"
-    keep = {k for k, n in threads.items() if not _HOST_SKIP.search(n)}
-  kernels = [
-    e
-    for e in events
-    if e.get("ph") == "X"
-    and (e.get("pid"), e.get("tid")) in keep
-    and e.get("dur", 0) >= 0
-    and (device or not _HOST_WRAPPERS.search(e.get("name", "")))
-  ]
+    source = "host threads (no device in the trace)"
+    keep = {k for k, n in threads.items() if n != "python"}
+  kernels = _leaves(
+    [
+      e
+      for e in events
+      if e.get("ph") == "X"
+      and (e.get("pid"), e.get("tid")) in keep
+      and e.get("dur", 0) >= 0
+      and (devices or not _HOST_WRAPPERS.search(e.get("name", "")))
+    ]
+  )
   by_name = collections.defaultdict(lambda: [0, 0.0])
   by_kind = collections.defaultdict(lambda: [0, 0.0])
   for e in kernels:
@@ -94,31 +149,33 @@ def summarize_trace(events: list[dict], calls: int, wall_s: float, top: int = 15
     by_name[e["name"]][1] += e["dur"]
     by_kind[kind(e["name"])][0] += 1
     by_kind[kind(e["name"])][1] += e["dur"]
-  busy_us = _union((e["ts"], e["ts"] + e["dur"]) for e in kernels)
-  wall_ms = wall_s / calls * 1e3
-  busy_ms = busy_us / calls / 1e3
+  total_us = sum(d for _, d in by_name.values())
+  wall_ms = wall_s / units * 1e3
+  busy_ms = _union((e["ts"], e["ts"] + e["dur"]) for e in kernels) / units / 1e3
   names = sorted(by_name.items(), key=lambda kv: -kv[1][1])
   return {
+    # Every figure below is per unit: `units` of them were traced.
+    "unit": unit,
+    "units": units,
     "source": source,
     "threads": sorted(threads[k] for k in keep),
-    "calls": calls,
-    "wall_ms_per_call": wall_ms,
-    "busy_ms_per_call": busy_ms,
-    "kernel_ms_per_call": sum(d for _, d in by_name.values()) / calls / 1e3,
-    "gap_ms_per_call": wall_ms - busy_ms,
+    "wall_ms": wall_ms,
+    "busy_ms": busy_ms,
+    "kernel_ms": total_us / units / 1e3,
+    "gap_ms": wall_ms - busy_ms,
     "busy_fraction": busy_ms / wall_ms if wall_ms > 0 else None,
-    "kernels_per_call": len(kernels) / calls,
-    "mean_kernel_us": (sum(d for _, d in by_name.values()) / len(kernels)) if kernels else None,
+    "kernels": len(kernels) / units,
+    "mean_kernel_us": total_us / len(kernels) if kernels else None,
     "by_kind": {
-      k: {"count_per_call": c / calls, "ms_per_call": d / calls / 1e3}
+      k: {"count": c / units, "ms": d / units / 1e3}
       for k, (c, d) in sorted(by_kind.items(), key=lambda kv: -kv[1][1])
     },
     "top": [
       {
         "name": n[:160],
         "kind": kind(n),
-        "count_per_call": c / calls,
-        "ms_per_call": d / calls / 1e3,
+        "count": c / units,
+        "ms": d / units / 1e3,
         "mean_us": d / c,
       }
       for n, (c, d) in names[:top]
@@ -137,11 +194,33 @@ def read_trace(folder: str) -> list[dict]:
   return data["traceEvents"] if isinstance(data, dict) else data
 
 
-def profile_calls(fn, calls: int, top: int = 15, units_per_call: int = 1) -> dict:
+def _reset_profiler() -> None:
+  """After a failed trace: stop it, and clear jax's state if its stop failed half-way, so that
+  the next case's trace can start (else every later case reads "already started")."""
+  import contextlib
+
+  with contextlib.suppress(Exception):  # nothing was running, or it cannot stop: reset below
+    jax.profiler.stop_trace()
+  with contextlib.suppress(Exception):  # another jax: nothing more to do
+    from jax._src import profiler as _profiler
+
+    _profiler._profile_state.reset()
+
+
+def profile_calls(
+  fn, calls: int, top: int = 15, units_per_call: int = 1, unit: str = "call"
+) -> dict:
   """Traces `calls` calls of `fn` (already compiled and warm; it returns arrays to wait on).
 
-  The figures are per unit, `units_per_call` units per call (e.g. the env steps of a scan)."""
+  Figures are per unit, `units_per_call` units per call (e.g. the env steps of a scan)."""
   wall = None
+  units = calls * units_per_call
+  flags = os.environ.get("XLA_FLAGS", "")
+  meta = {
+    "traced_calls": calls,
+    "xla_flags": flags,
+    "command_buffers_while_profiling": COMMAND_BUFFER_FLAG in flags,
+  }
   with tempfile.TemporaryDirectory() as folder:
     # A profiler that fails (no CUPTI, another jaxlib) costs the reading, not the bench run.
     try:
@@ -154,6 +233,13 @@ def profile_calls(fn, calls: int, top: int = 15, units_per_call: int = 1) -> dic
         wall = time.perf_counter() - t0
       events = read_trace(folder)
     except Exception as e:  # noqa: BLE001 - any profiler failure is recorded, not raised
-      ms = None if wall is None else wall / calls * 1e3
-      return {"error": f"{type(e).__name__}: {e}", "calls": calls, "wall_ms_per_call": ms}
-  return {**summarize_trace(events, calls * units_per_call, wall, top), "traced_calls": calls}
+      _reset_profiler()
+      ms = None if wall is None else wall / units * 1e3
+      return {
+        "error": f"{type(e).__name__}: {e}",
+        "unit": unit,
+        "units": units,
+        "wall_ms": ms,
+        **meta,
+      }
+  return {**summarize_trace(events, units, wall, top, unit), **meta}

@@ -43,6 +43,11 @@ RESUMABLE_KEYS = frozenset(
 )
 
 
+# Keys added after runs were checkpointed: left out of the fingerprint while at their default, so
+# that those runs (whose configs lack them, i.e. hold the default) still resume.
+LATER_KEYS = frozenset({"flat_optimizer"})
+
+
 def _key(default, doc: str, check: str = "", choices: tuple = ()):
   """A config field. ``check``: "pos" (> 0), "nonneg" (>= 0), "unit" ([0, 1]), "frac" ((0, 1]);
   every float is also checked for finiteness. ``choices``: the valid values of a string."""
@@ -191,7 +196,11 @@ class Config:
 
   def fingerprint(self) -> str:
     """Hash of everything a checkpoint's shapes and semantics depend on."""
-    d = {k: v for k, v in self.to_dict().items() if k not in RESUMABLE_KEYS}
+    d = {
+      k: v
+      for k, v in self.to_dict().items()
+      if k not in RESUMABLE_KEYS and not (k in LATER_KEYS and v == FIELDS[k].default)
+    }
     return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 

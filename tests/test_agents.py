@@ -237,24 +237,33 @@ def test_fused_critics_update_matches_per_critic_update(algo, sac_state, ddpg_st
 
 
 @pytest.mark.parametrize("algo", ["sac", "ddpg"])
-def test_flat_optimizer_update_matches_per_leaf_adam(algo, sac_state, ddpg_state):
-  """optax.flatten: the same Adam step on one vector (the state is all zeros before the first
-  step in both layouts, so the flat state is the per-leaf one concatenated)."""
-  agent, state = (sac, sac_state) if algo == "sac" else (ddpg, ddpg_state)
-  config = agent_lib.with_options(state.config, flat_optimizer=True)
-  flat = agent.init(jax.random.PRNGKey(1), jnp.zeros((1, S)), 2, config)
-  flat = flat.replace(
-    **{k: getattr(state, k) for k in vars(state) if k.endswith("params")},
-    actor_opt_state=flat.actor_tx.init(state.actor_params),
-    critic_opt_state=flat.critic_tx.init(state.critic_params),
-  )
-  assert len(jax.tree.leaves(flat.critic_opt_state)) < len(jax.tree.leaves(state.critic_opt_state))
-  batch, key = make_batch(), jax.random.PRNGKey(4)
-  new, m = jax.jit(agent.update)(state, batch, key)
-  new_f, m_f = jax.jit(agent.update)(flat, batch, key)
+def test_flat_optimizer_updates_match_per_leaf_adam(algo):
+  """optax.flatten: three updates with a gradient clip that binds give the per-leaf Adam's
+  params (moments carried across steps; the clip's global norm summed in another order)."""
+  agent = sac if algo == "sac" else ddpg
+  base = CONFIG.replace(algo=algo, max_grad_norm=0.1)
+  flat_cfg = agent_lib.with_options(base, flat_optimizer=True)
+  init = lambda c: agent.init(jax.random.PRNGKey(1), jnp.zeros((1, S)), 2, c)  # noqa: E731
+  states = {
+    "leaf": init(base),
+    "flat": init(flat_cfg),
+    "no_clip": init(base.replace(max_grad_norm=0.0)),
+  }
+  n_leaf = len(jax.tree.leaves(states["leaf"].critic_opt_state))
+  assert len(jax.tree.leaves(states["flat"].critic_opt_state)) < n_leaf  # one vector per moment
+  update = jax.jit(agent.update)
+  for i in range(3):
+    batch, key = make_batch(jax.random.PRNGKey(10 + i)), jax.random.PRNGKey(20 + i)
+    states = {k: update(s, batch, key)[0] for k, s in states.items()}
   for k in ("actor_params", "critic_params"):
-    _assert_trees_close(getattr(new, k), getattr(new_f, k))
-  _assert_trees_close(m, m_f)
+    _assert_trees_close(getattr(states["leaf"], k), getattr(states["flat"], k))
+  # The clip binds here: without it the critic params come out elsewhere.
+  diff = jax.tree.map(
+    lambda a, b: float(jnp.max(jnp.abs(a - b))),
+    states["leaf"].critic_params,
+    states["no_clip"].critic_params,
+  )
+  assert max(jax.tree.leaves(diff)) > 1e-4
 
 
 def test_default_options_are_the_original_path(sac_state):
@@ -318,3 +327,18 @@ def test_all_options_together_run_finite_in_bf16():
     x for x in jax.tree.leaves(new.critic_opt_state) if jnp.issubdtype(x.dtype, jnp.floating)
   ]
   assert floats and all(x.dtype == jnp.float32 for x in floats)
+
+
+def test_keys_added_later_keep_old_fingerprints():
+  """A run checkpointed before `flat_optimizer` existed resumes: at its default the key is left
+  out of the fingerprint (the hash is the one the older code computed); set, it counts."""
+  import hashlib
+  import json
+
+  from rsdrl import config as config_lib
+
+  d = {k: v for k, v in CONFIG.to_dict().items() if k not in config_lib.RESUMABLE_KEYS}
+  del d["flat_optimizer"]
+  old = hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
+  assert CONFIG.fingerprint() == old
+  assert CONFIG.replace(flat_optimizer=True).fingerprint() != old

@@ -50,10 +50,11 @@ def test_bench_tiny_writes_the_schema(tmp_path):
     } <= set(r)
     assert r["finite"] and r["ms_per_update"] > 0 and r["network_bytes"] > 0
     prof = r["profile"]  # a jax.profiler trace of 2 updates, read back (host threads on a CPU)
-    assert prof["calls"] == 2 and prof["kernels_per_call"] > 0, prof
-    assert 0 < prof["busy_ms_per_call"] <= prof["wall_ms_per_call"] * 1.05
-    assert sum(k["count_per_call"] for k in prof["by_kind"].values()) == prof["kernels_per_call"]
-    assert prof["top"] and prof["top"][0]["ms_per_call"] >= prof["top"][-1]["ms_per_call"]
+    assert prof["unit"] == "update" and prof["units"] == 2 and prof["kernels"] > 0, prof
+    assert 0 < prof["busy_ms"] <= prof["kernel_ms"] * 1.0001 and prof["busy_ms"] <= prof["wall_ms"]
+    assert sum(k["count"] for k in prof["by_kind"].values()) == pytest.approx(prof["kernels"])
+    assert prof["top"] and prof["top"][0]["ms"] >= prof["top"][-1]["ms"]
+    assert prof["threads"] and "python" not in prof["threads"]
   assert data["updates"][1]["options"]["compute_dtype"] == "bfloat16"
   (mem,) = data["memory"]
   assert mem["estimate_bytes"] > 0 and mem["array_bytes"] >= mem["estimate_bytes"] * 0.9
@@ -82,28 +83,85 @@ def test_trace_summary_against_hand_values():
   }
   kernels = [
     x(7, 1, "sm90_xmma_fprop_implicit_gemm_bf16", 0, 100),  # a convolution
-    x(7, 1, "loop_add_fusion", 50, 100),  # overlaps the first by 50 us
+    x(7, 1, "loop_convert_fusion", 50, 100),  # overlaps the first by 50 us; a cast, no conv
     x(7, 1, "nvjet_hsh_gemm", 400, 300),  # a matrix product
-    x(7, 1, "loop_add_fusion", 1000, 100),
+    x(7, 1, "loop_convert_fusion", 1000, 100),
   ]
   events = meta + kernels + [x(8, 1, "fusion.1", 0, 900), x(1, 2, "PjitFunction", 0, 2000)]
-  s = summarize_trace(events, calls=2, wall_s=0.004)
+  s = summarize_trace(events, units=2, wall_s=0.004, unit="update")
   assert s["source"] == "device streams" and s["threads"] == ["Stream #7(Compute)"]
-  assert s["kernels_per_call"] == 2.0
+  assert (s["unit"], s["units"], s["kernels"]) == ("update", 2, 2.0)
   # busy: [0, 150] + [400, 700] + [1000, 1100] = 550 us over 2 calls; kernels sum to 600 us.
-  assert s["busy_ms_per_call"] == pytest.approx(0.275)
-  assert s["kernel_ms_per_call"] == pytest.approx(0.3)
-  assert s["wall_ms_per_call"] == pytest.approx(2.0)
-  assert s["gap_ms_per_call"] == pytest.approx(2.0 - 0.275)
-  assert s["by_kind"]["convolution"] == {"count_per_call": 0.5, "ms_per_call": 0.05}
-  assert s["by_kind"]["matmul"]["ms_per_call"] == pytest.approx(0.15)
-  assert s["by_kind"]["other"] == {"count_per_call": 1.0, "ms_per_call": 0.1}
+  assert s["busy_ms"] == pytest.approx(0.275)
+  assert s["kernel_ms"] == pytest.approx(0.3)
+  assert s["wall_ms"] == pytest.approx(2.0)
+  assert s["gap_ms"] == pytest.approx(2.0 - 0.275)
+  assert s["by_kind"]["convolution"] == {"count": 0.5, "ms": 0.05}
+  assert s["by_kind"]["matmul"]["ms"] == pytest.approx(0.15)
+  assert s["by_kind"]["other"] == {"count": 1.0, "ms": 0.1}
   assert [t["name"] for t in s["top"]] == [
     "nvjet_hsh_gemm",
-    "loop_add_fusion",
+    "loop_convert_fusion",
     "sm90_xmma_fprop_implicit_gemm_bf16",
   ]
-  assert s["top"][1]["count_per_call"] == 1.0 and s["top"][1]["mean_us"] == 100.0
+  assert s["top"][1]["count"] == 1.0 and s["top"][1]["mean_us"] == 100.0
+  # A GPU run whose trace has no device kernels is an error, not host events read as kernels.
+  assert "error" in summarize_trace(meta[3:] + events[-1:], 2, 0.004, device=True)
+
+
+def test_trace_summary_on_a_cpu_counts_innermost_thunks():
+  """On a CPU the thunks of a `while` loop nest in the loop's event: only the innermost count,
+  on every thread but the Python one (jax 0.10 runs thunks on the PjRt client's thread)."""
+  from eval.profile import summarize_trace
+
+  meta = [
+    {"ph": "M", "pid": 5, "name": "process_name", "args": {"name": "/host:CPU"}},
+    {"ph": "M", "pid": 5, "tid": 1, "name": "thread_name", "args": {"name": "python"}},
+    {
+      "ph": "M",
+      "pid": 5,
+      "tid": 2,
+      "name": "thread_name",
+      "args": {"name": "tf_XLAPjRtCpuClient/1"},
+    },
+  ]
+  x = lambda tid, name, ts, dur: {
+    "ph": "X",
+    "pid": 5,
+    "tid": tid,
+    "name": name,
+    "ts": ts,
+    "dur": dur,
+  }
+  events = meta + [
+    x(1, "PjitFunction", 0, 500),
+    x(2, "ThunkExecutor::Execute", 0, 400),  # a wrapper: never a kernel
+    x(2, "while.3", 10, 300),  # encloses the two below
+    x(2, "ynn_fusion", 20, 100),
+    x(2, "convolution.1", 150, 100),
+    x(2, "copy.2", 320, 50),
+  ]
+  s = summarize_trace(events, units=1, wall_s=0.001, device=False)
+  assert s["threads"] == ["tf_XLAPjRtCpuClient/1"]
+  assert s["kernels"] == 3.0 and s["kernel_ms"] == pytest.approx(0.25)
+  assert s["by_kind"]["convolution"]["ms"] == pytest.approx(0.1)
+  assert {t["name"] for t in s["top"]} == {"ynn_fusion", "convolution.1", "copy.2"}
+
+
+def test_profile_flag_keeps_command_buffers(monkeypatch):
+  from jax._src import xla_bridge
+
+  from eval import profile
+
+  monkeypatch.delenv("XLA_FLAGS", raising=False)
+  monkeypatch.setattr(xla_bridge, "backends_are_initialized", lambda: False)
+  assert not profile.keep_command_buffers(["--profile", "0"]) and "XLA_FLAGS" not in os.environ
+  assert profile.keep_command_buffers(["--tiny", "--profile=3"])
+  assert os.environ["XLA_FLAGS"] == profile.COMMAND_BUFFER_FLAG
+  monkeypatch.setenv("XLA_FLAGS", "--xla_dump_to=/tmp/x")
+  monkeypatch.setattr(xla_bridge, "backends_are_initialized", lambda: True)
+  assert not profile.keep_command_buffers(["--profile", "10"])  # too late: XLA has its flags
+  assert os.environ["XLA_FLAGS"] == "--xla_dump_to=/tmp/x"
 
 
 RUN_KEYS = {
