@@ -5,14 +5,16 @@ floor from XLA's cost analysis.
     python -m eval.bench [--tiny] [--algos sac ddpg] [--obs fusion] [--batch 512]
                          [--variants baseline bf16 fused reuse fast] [--loop-variants ...]
                          [--sections updates memory loop brax_sac] [--brax-sac] [--sbs-* ...]
+                         [--profile N]
 
 Sections (each row names its settings; the JSON also holds the machine and every argument):
 
 * ``updates``: the isolated update step, ``replay.sample`` + ``agent.update``, jitted once and
   called ``--updates`` times on a filled fake buffer (random uint8 images, random sensor values),
-  timed after a warm-up; the median of ``--repeats`` timings. Each row carries XLA's
-  ``cost_analysis()`` of that same executable (flops, bytes accessed) and the floor they give
-  at the device's bf16 matrix rate and memory bandwidth (the figures in ``PEAKS``).
+  timed after a warm-up; the median of ``--repeats`` timings; with ``--profile N`` also a
+  ``jax.profiler`` trace of N more updates (``eval.profile``: kernels, busy time, gaps). Each
+  row carries XLA's ``cost_analysis()`` of that same executable (flops, bytes accessed) and
+  the floor they give at the device's bf16 matrix rate and memory bandwidth (``PEAKS``).
 * ``loop``: ``rsdrl.train.make_train`` on CarTrack, ``--loop-epochs`` epochs after the first
   (compile) epoch; env steps/s and gradient steps/s.
 * ``memory``: a ``--memory-capacity`` transition buffer allocated on the device (measured from

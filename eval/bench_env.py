@@ -1,7 +1,7 @@
 """Env throughput benchmark: env steps per second for physics only, obs="sensor" and obs="fusion".
 
     python -m eval.bench_env [--batch 64 256] [--steps 20] [--cases fusion fusion_obstacles ...]
-                             [--out docs/results | --out docs/results/NAME.json]
+                             [--profile N] [--out docs/results | --out docs/results/NAME.json]
 
 Each case jits a `lax.scan` of `--steps` vectorised env steps (auto-reset on, as in training)
 and times it after a warm-up call. "physics" is the car's MJX step alone (the control period's

@@ -1,20 +1,20 @@
-"""Where a compiled call's time goes: a `jax.profiler` trace, summarised per call.
+"""Where a compiled call's time goes: a `jax.profiler` trace, summarised per unit.
 
 `profile_calls(fn, n)` runs `fn()` n times under `jax.profiler.trace` (its Perfetto JSON, which
 jaxlib writes without TensorBoard) and `summarize_trace` reads the events back: on a GPU the
-kernels on the device's streams (CUPTI's activity records), on a CPU the XLA thunks on the
-host's executor threads. Per call it gives the wall clock, the time some kernel was running
-(the union of the kernel intervals: the device's busy time), the gaps between (wall minus busy:
-launch and dispatch overhead, host work), the number of kernels, and the kernels grouped by
-kind (convolution, matrix product, copy, other fusions) and by name, largest first.
+kernels on the device's stream lines (CUPTI's activity records), on a CPU the innermost XLA
+thunks of every host thread but Python's. Per unit (a call, or an env step of one) it gives the
+wall clock, the time some kernel was running (the union of the kernel intervals: the device's
+busy time), the gaps between (wall minus busy: launch and dispatch overhead, host work), the
+number of kernels, and the kernels grouped by kind (convolution, matrix product, copy, other)
+and by name, largest first.
 
     python -m eval.bench --sections updates --profile 10 ...   # a `profile` per update case
     python -m eval.bench_env --cases physics fusion --profile 1 ...   # per vectorised env step
 
 Tracing slows what it traces (every kernel is an event; on a CPU, where XLA runs thousands of
 small thunks per env step, by several times), so the trace's own wall clock is not the timing:
-compare its busy and gap shares, and read speed from the untraced timing beside it. On a CPU the
-thunks of a `while` loop are nested in its event, so the kernel sum there counts some twice.
+compare its busy and gap shares, and read speed from the untraced timing beside it.
 """
 
 from __future__ import annotations
@@ -49,16 +49,19 @@ COMMAND_BUFFER_FLAG = "--xla_enable_command_buffers_during_profiling=true"
 
 def keep_command_buffers(argv) -> bool:
   """Adds COMMAND_BUFFER_FLAG to XLA_FLAGS when `argv` asks for a profile (`--profile N`, N > 0)
-  and jax's backends are not yet up (XLA reads its flags then). True if it takes effect."""
+  and jax's backends are not yet up (XLA reads its flags then). True if it takes effect.
+
+  It reads `--profile` alone (the benches' own parsers need the backend for their defaults)."""
+  import argparse
+
   from jax._src import xla_bridge
 
-  wanted = False
-  for i, a in enumerate(argv):
-    value = a.split("=", 1)[1] if a.startswith("--profile=") else None
-    if a == "--profile" and i + 1 < len(argv):
-      value = argv[i + 1]
-    if value is not None:
-      wanted = value.strip().lstrip("-").isdigit() and int(value) > 0
+  only = argparse.ArgumentParser(add_help=False)
+  only.add_argument("--profile", type=int, default=0)
+  try:
+    wanted = only.parse_known_args(argv)[0].profile > 0
+  except SystemExit:  # not a number: the bench's own parser refuses it with the message
+    wanted = False
   flags = os.environ.get("XLA_FLAGS", "")
   if COMMAND_BUFFER_FLAG in flags:
     return True
@@ -145,10 +148,9 @@ def summarize_trace(
   by_name = collections.defaultdict(lambda: [0, 0.0])
   by_kind = collections.defaultdict(lambda: [0, 0.0])
   for e in kernels:
-    by_name[e["name"]][0] += 1
-    by_name[e["name"]][1] += e["dur"]
-    by_kind[kind(e["name"])][0] += 1
-    by_kind[kind(e["name"])][1] += e["dur"]
+    for entry in (by_name[e["name"]], by_kind[kind(e["name"])]):
+      entry[0] += 1
+      entry[1] += e["dur"]
   total_us = sum(d for _, d in by_name.values())
   wall_ms = wall_s / units * 1e3
   busy_ms = _union((e["ts"], e["ts"] + e["dur"]) for e in kernels) / units / 1e3

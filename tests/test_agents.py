@@ -243,7 +243,7 @@ def test_flat_optimizer_updates_match_per_leaf_adam(algo):
   agent = sac if algo == "sac" else ddpg
   base = CONFIG.replace(algo=algo, max_grad_norm=0.1)
   flat_cfg = agent_lib.with_options(base, flat_optimizer=True)
-  init = lambda c: agent.init(jax.random.PRNGKey(1), jnp.zeros((1, S)), 2, c)  # noqa: E731
+  init = lambda c: agent.init(jax.random.PRNGKey(1), jnp.zeros((1, S)), 2, c)
   states = {
     "leaf": init(base),
     "flat": init(flat_cfg),
