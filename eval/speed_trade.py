@@ -62,10 +62,7 @@ def compare(run_dir: Path, routes: int, discounts=DISCOUNTS, log=print) -> dict:
   discounts = tuple(sorted({*discounts, config.discount}))
   env = evaluate.held_out_env(config, validation=True)
   start = time.perf_counter()
-  rollouts = {
-    which: table.rollout_seeds(run_dir, config, env, routes, None, which)
-    for which in ("final", "val_best")
-  }
+  rollouts = table.rollout_seeds(run_dir, config, env, routes, None, ("final", "val_best"))
   seeds = []
   for i in range(config.num_seeds):
     entry = {"seed_index": i, "seed": config.seed + i}

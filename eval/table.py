@@ -307,35 +307,52 @@ def best_and_worst(per_route: dict) -> tuple[int, int]:
   return int(ok[np.argmin(rmse[ok])]), int(bad[np.argmax(rmse[bad])])
 
 
-def rollout_seeds(run_dir: Path, config, env, routes: int, max_steps, which: str = "final") -> dict:
-  """Every seed's agent of a run (final checkpoint or validation-best) driving ``routes`` routes
-  of ``env`` in one compile, with the per-step traces: host arrays with a leading seed axis."""
+def rollout_seeds(
+  run_dir: Path, config, env, routes: int, max_steps, which: tuple[str, ...] = ("final",)
+) -> dict[str, dict]:
+  """Every seed's agent of a run driving ``routes`` routes of ``env`` with the per-step traces,
+  for each agent set in ``which`` ("final": the newest checkpoint, "val_best": the
+  validation-best agents): ``{which: host arrays with a leading seed axis}``. One trace and one
+  compile serve every set (the agents differ only in their parameters)."""
   import jax
 
   from eval import evaluate
 
-  loaded = [_load_agent(run_dir, env, i, which) for i in range(config.num_seeds)]
-  agent, first = loaded[0][0], loaded[0][1]
+  loaded = {w: [_load_agent(run_dir, env, i, w) for i in range(config.num_seeds)] for w in which}
+  agent, first, _ = loaded[which[0]][0]
   # Each load builds its own template, whose static fields need not compare equal: stack the
-  # leaves into the first seed's structure.
+  # leaves into the first seed's structure, the same for every set (so one trace serves all).
   treedef = jax.tree.structure(first)
-  leaves = [jax.tree.leaves(s) for _, s, _ in loaded]
-  states = jax.tree.unflatten(treedef, [jax.numpy.stack(x) for x in zip(*leaves)])
+  states = {
+    w: jax.tree.unflatten(
+      treedef, [jax.numpy.stack(x) for x in zip(*(jax.tree.leaves(s) for _, s, _ in seeds))]
+    )
+    for w, seeds in loaded.items()
+  }
   key = jax.random.PRNGKey(0)
   policy = lambda obs, state: agent.act(state, obs, key, deterministic=True)  # noqa: E731
-  rollout = evaluate.make_rollout(env, policy, routes, max_steps, trace=True)
-  return jax.device_get(jax.jit(jax.vmap(rollout))(states))
+  rollout = jax.jit(jax.vmap(evaluate.make_rollout(env, policy, routes, max_steps, trace=True)))
+  return {w: jax.device_get(rollout(s)) for w, s in states.items()}
 
 
-def evaluate_run(run_dir: Path, config, protocol: dict, which: str = "final") -> list[dict]:
-  """Scores every seed of a run's final checkpoint (or its validation-best agents,
-  ``which="val_best"``) on the held-out routes (one compile)."""
-  from eval import evaluate, speed_trade
+def evaluate_run(
+  run_dir: Path, config, protocol: dict, which: tuple[str, ...] = ("final",)
+) -> dict[str, list[dict]]:
+  """Scores every seed of a run's final checkpoint and / or its validation-best agents (the
+  sets in ``which``) on the held-out routes (one compile): ``{which: per-seed results}``."""
+  from eval import evaluate
 
   env = evaluate.held_out_env(config)
-  per_seed = rollout_seeds(
+  per_set = rollout_seeds(
     run_dir, config, env, protocol["eval"]["routes"], protocol["eval"]["max_steps"], which
   )
+  return {w: _seed_results(per_seed, config) for w, per_seed in per_set.items()}
+
+
+def _seed_results(per_seed: dict, config) -> list[dict]:
+  """Per-seed summaries, discounted returns and best / worst route traces of a rollout."""
+  from eval import evaluate, speed_trade
+
   results = []
   for i in range(config.num_seeds):
     per_route = seed_slice(per_seed, i)
@@ -394,15 +411,17 @@ def run_part(
     not by_episodes or episodes_per_seed >= protocol["episodes"] - 1e-9
   )
   start = time.perf_counter()
-  seeds = evaluate_run(run_dir, config, protocol)
-  val_best = None
+  # An extra reading, decided before these parts ran: the final checkpoint stays the scored
+  # one (`eval`); each seed's validation-best agent is scored on the same held-out routes.
+  scored = evaluate_run(
+    run_dir, config, protocol, ("final", "val_best") if config.val_every else ("final",)
+  )
+  seeds, val_best = scored["final"], None
   if config.val_every:
     from rsdrl.checkpoint import read_val_best
 
-    # An extra reading, decided before these parts ran: the final checkpoint stays the scored
-    # one (`eval`); this scores each seed's validation-best agent on the same held-out routes.
     meta, _ = read_val_best(run_dir)
-    val_best = {**meta, "eval": evaluate_run(run_dir, config, protocol, which="val_best")}
+    val_best = {**meta, "eval": scored["val_best"]}
   payload = {
     "part": part.name,
     "row": part.row.name,

@@ -87,8 +87,37 @@ class Sizes(NamedTuple):
 VAL_KEY = 2_000_003
 
 
+# Compile options of programs that run once per run (the trainer's init: every network's
+# initialisation with its threefry draws, the envs' reset, the buffer's allocation). On the CPU,
+# LLVM's optimisations take most of their compile time (a fusion critic's init: 10 s against
+# 1.9 s without them) and buy nothing for a program that runs once. The values agree up to
+# float rounding (a few params a few ulp apart; tests/test_networks.py), so a CPU run's initial
+# params differ in the last bit from those of the code before this option. Other backends
+# compile them as usual.
+RUN_ONCE_OPTIONS = {"xla_backend_optimization_level": 0}
+
+
+class jit_once:
+  """``jax.jit(fn, **jit_kwargs)`` for a function called once or a few times per process: on the
+  CPU backend each new argument signature is lowered and compiled with ``RUN_ONCE_OPTIONS``
+  (jax's persistent compilation cache applies as usual); elsewhere it is the plain ``jax.jit``."""
+
+  def __init__(self, fn: Callable, **jit_kwargs):
+    self.jitted = jax.jit(fn, **jit_kwargs)
+    self._compiled: dict = {}
+
+  def __call__(self, *args):
+    if jax.default_backend() != "cpu":
+      return self.jitted(*args)
+    leaves, treedef = jax.tree.flatten(args)
+    signature = (treedef, tuple((jnp.shape(x), jnp.result_type(x)) for x in leaves))
+    if signature not in self._compiled:
+      self._compiled[signature] = self.jitted.lower(*args).compile(RUN_ONCE_OPTIONS)
+    return self._compiled[signature](*args)
+
+
 class Trainer(NamedTuple):
-  init: Callable  # key -> TrainState
+  init: Callable  # key -> TrainState; jitted (jit_once)
   chunk: Callable  # TrainState -> (TrainState, sums); jitted, donates its argument
   evaluate: Callable  # (TrainState, key) -> metrics; jitted
   # TrainState -> "val/*" metrics on the fixed validation episodes; jitted; None without val_env
@@ -456,7 +485,7 @@ def make_train(
       lambda state: val_fn(state, val_key), in_shardings=(shardings,), out_shardings=replicated
     )
   return Trainer(
-    init=jax.jit(init, in_shardings=(replicated,), out_shardings=shardings),
+    init=jit_once(init, in_shardings=(replicated,), out_shardings=shardings),
     chunk=jax.jit(
       chunk, donate_argnums=0, in_shardings=(shardings,), out_shardings=(shardings, replicated)
     ),

@@ -10,6 +10,7 @@ import pytest
 
 from rsdrl import networks
 from rsdrl.config import Config
+from rsdrl.train import jit_once
 
 B, H, W, S = 3, 8, 8, 16
 
@@ -28,7 +29,7 @@ CONFIG = Config(block_channels=(4, 8), block_strides=(2, 2), hidden_sizes=(32, 3
 def test_encoder_feature_sizes(mode, size):
   obs = make_obs(mode)
   enc = networks.FusionEncoder(obs_mode=mode, block_channels=(4, 8), block_strides=(2, 2))
-  params = jax.jit(enc.init)(jax.random.PRNGKey(1), obs)
+  params = jit_once(enc.init)(jax.random.PRNGKey(1), obs)
   feats = jax.jit(enc.apply)(params, obs)
   assert feats.shape == (B, size)
   assert np.all(np.isfinite(feats))
@@ -69,7 +70,7 @@ def test_residual_block_zeroed_is_projection_shortcut(num_convs):
   x = jax.random.normal(jax.random.PRNGKey(0), (B, 8, 8, 4))
   conv = functools.partial(nn.Conv, padding="SAME")
   block = networks.ResidualBlock(features=6, conv=conv, act=nn.relu, strides=2, num_convs=num_convs)
-  init = jax.jit(block.init)(jax.random.PRNGKey(1), x)
+  init = jit_once(block.init)(jax.random.PRNGKey(1), x)
   params = _zero_residual(init, num_convs)
   out = jax.jit(block.apply)(params, x)
   shortcut = nn.Conv(6, (1, 1), strides=(2, 2), padding="SAME").apply(
@@ -85,9 +86,21 @@ def test_residual_block_identity_shortcut_when_shapes_match():
   x = jax.random.normal(jax.random.PRNGKey(0), (B, 8, 8, 6))
   conv = functools.partial(nn.Conv, padding="SAME")
   block = networks.ResidualBlock(features=6, conv=conv, act=nn.relu, strides=1)
-  params = block.init(jax.random.PRNGKey(1), x)
+  params = jit_once(block.init)(jax.random.PRNGKey(1), x)
   assert "shortcut" not in params["params"]
-  np.testing.assert_array_equal(block.apply(_zero_residual(params, 2), x), x)
+  np.testing.assert_array_equal(jax.jit(block.apply)(_zero_residual(params, 2), x), x)
+
+
+def test_run_once_compile_gives_the_params_of_jit():
+  """``jit_once`` (the CPU compiles run-once programs without LLVM's optimisations) computes
+  what ``jax.jit`` computes up to float rounding (a few params up to 4 ulp apart: the truncated
+  normal's arithmetic is contracted differently): the trainer's init uses it."""
+  nets = networks.make_networks("sensor", 2, CONFIG, actor_out_size=4, num_critics=2)
+  obs, key = make_obs("sensor"), jax.random.PRNGKey(3)
+  once = jit_once(nets.critic_init)
+  fast, plain = once(key, obs), jax.jit(nets.critic_init)(key, obs)
+  jax.tree.map(lambda a, b: np.testing.assert_array_max_ulp(a, b, maxulp=4), fast, plain)
+  assert once(jax.random.PRNGKey(4), obs) is not None and len(once._compiled) == 1  # reused
 
 
 def test_images_scaled_inside_network():
@@ -100,8 +113,8 @@ def test_shared_encoder_actor_reads_stop_gradient_features():
   config = CONFIG.replace(shared_encoder=True)
   nets = networks.make_networks("fusion", 2, config, actor_out_size=4, num_critics=2)
   obs = make_obs("fusion")
-  cparams = jax.jit(nets.critic_init)(jax.random.PRNGKey(0), obs)
-  aparams = jax.jit(nets.actor_init)(jax.random.PRNGKey(1), obs)
+  cparams = jit_once(nets.critic_init)(jax.random.PRNGKey(0), obs)
+  aparams = jit_once(nets.actor_init)(jax.random.PRNGKey(1), obs)
   assert "encoders_0" in cparams["params"] and "encoders_1" not in cparams["params"]
   assert not any(k.startswith("FusionEncoder") for k in aparams["params"])
   grads = jax.jit(jax.grad(lambda c: nets.actor_apply(aparams, c, obs).sum()))(cparams)
@@ -140,7 +153,7 @@ def test_fused_critic_ensemble_matches_per_critic_networks(shared):
   obs, action = make_obs("fusion"), jax.random.uniform(jax.random.PRNGKey(5), (B, 2))
   plain = networks.make_networks("fusion", 2, config, 4, 2, fused_critics=False)
   fused = networks.make_networks("fusion", 2, config, 4, 2, fused_critics=True)
-  params = jax.jit(plain.critic_init)(jax.random.PRNGKey(0), obs)
+  params = jit_once(plain.critic_init)(jax.random.PRNGKey(0), obs)
   stacked = networks.stack_critic_params(params, 2, shared)
   # The fused init has the same layout as the stacked per-critic params.
   init = jax.eval_shape(fused.critic_init, jax.random.PRNGKey(0), obs)
@@ -176,8 +189,8 @@ def test_bf16_compute_keeps_float32_params_and_is_close_to_float32():
   obs, action = make_obs("fusion"), jax.random.uniform(jax.random.PRNGKey(5), (B, 2))
   f32 = networks.make_networks("fusion", 2, CONFIG, 4, 2, dtype="float32", fused_critics=True)
   bf16 = networks.make_networks("fusion", 2, CONFIG, 4, 2, dtype="bfloat16", fused_critics=True)
-  cparams = jax.jit(f32.critic_init)(jax.random.PRNGKey(0), obs)
-  aparams = jax.jit(f32.actor_init)(jax.random.PRNGKey(1), obs)
+  cparams = jit_once(f32.critic_init)(jax.random.PRNGKey(0), obs)
+  aparams = jit_once(f32.actor_init)(jax.random.PRNGKey(1), obs)
   # Same params (bf16 init gives the same float32 tree); only the arithmetic differs.
   assert jax.tree.map(lambda x: (x.shape, x.dtype), cparams) == jax.tree.map(
     lambda x: (x.shape, x.dtype), jax.eval_shape(bf16.critic_init, jax.random.PRNGKey(0), obs)
