@@ -87,22 +87,24 @@ def fusion_env():
 
 # ---- scheduling over the xdist workers (`make test`: -n 2 --dist loadfile) --------------------
 # Each file runs on one worker, so a module's fixtures (an env compiled once, a rollout) are
-# built once, not once per worker. Files go out longest first (their cold-cache times on the
-# 2-core CPU, serial: train_cli 167 s, brax 150 s, networks 95 s, ...), so that no long file is
-# left to run alone at the end while the other worker idles.
+# built once, not once per worker. Files go out longest first (their times in a cold-cache run
+# on the 2-core CPU, two workers, at 025c544: table 192 s, brax 189 s, train_cli 234 s less its
+# 104 s CarTrack fusion run, now the golden case, learning 100 s, golden 78 s plus about 20 s,
+# agents 87 s, env_camera 87 s, ...), so that no long file is left to run alone at the end
+# while the other worker idles.
 LONGEST_FIRST = (
-  "test_train_cli.py",
-  "test_brax.py",
-  "test_networks.py",
-  "test_env_camera.py",
-  "test_learning.py",
   "test_table.py",
-  "test_sharding.py",
+  "test_brax.py",
+  "test_train_cli.py",
+  "test_learning.py",
   "test_golden.py",
   "test_agents.py",
+  "test_env_camera.py",
   "test_env_dynamics.py",
-  "test_env_registry.py",
+  "test_sharding.py",
   "test_bench.py",
+  "test_env_registry.py",
+  "test_networks.py",
   "test_env_tracks.py",
 )
 

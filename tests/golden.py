@@ -55,12 +55,13 @@ CASES = {
     "eval_steps=12",
     *_COMMON,
   ],
-  # The real env: DDPG on CarTrack's sensor, episodes ending within the run (short episodes).
-  "cartrack_ddpg_sensor": [
+  # The real env, the paper's configuration: SAC on CarTrack's camera image fused with the
+  # sensor (16x16 RGB-D), episodes ending within the run (short episodes).
+  "cartrack_sac_fusion": [
     "--algo",
-    "ddpg",
+    "sac",
     "--obs",
-    "sensor",
+    "fusion",
     "--env",
     "CarTrack",
     "--num-envs",
@@ -76,7 +77,15 @@ CASES = {
     "--set",
     "eval_every=0",
     "--set",
+    "block_channels=8",
+    "--set",
+    "block_strides=2",
+    "--set",
     "env.episode_length=30",
+    "--set",
+    "env.image_height=16",
+    "--set",
+    "env.image_width=16",
     *_COMMON,
   ],
 }

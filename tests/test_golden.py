@@ -15,6 +15,10 @@ def test_run_matches_golden(name, tmp_path):
     json.loads(line) for line in (golden.GOLDEN / f"{name}.jsonl").read_text().splitlines()
   ]
   got = golden.run_case(name, tmp_path)
+  # The run's other outputs: its final checkpoint (at the last env step) and its perf record.
+  run = tmp_path / name
+  assert (run / "checkpoints" / str(expected[-1]["env_steps"])).is_dir()
+  assert (run / "perf.json").is_file() and (run / "config.json").is_file()
   assert [r["env_steps"] for r in got] == [r["env_steps"] for r in expected]
   for g, e in zip(got, expected):
     assert sorted(g) == sorted(e), set(g) ^ set(e)

@@ -479,62 +479,6 @@ def test_cli_subprocess_help():
   assert out.returncode == 0 and "--set KEY=VALUE" in out.stdout
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("obs", ["fusion"])
-def test_python_m_train_on_cartrack(obs, tmp_path):
-  """The real env end to end from the shell: a short ``python -m train`` run with tiny images.
-  (The sensor mode is covered in-process by tests/test_golden.py, image-only by the networks.)"""
-  run = tmp_path / "run"
-  argv = [
-    sys.executable,
-    "-m",
-    "train",
-    "--algo",
-    "sac" if obs != "image" else "ddpg",
-    "--obs",
-    obs,
-    "--env",
-    "CarTrack",
-    "--steps",
-    "100",
-    "--num-envs",
-    "2",
-    "--run",
-    str(run),
-    "--set",
-    "env.image_height=16",
-    "--set",
-    "env.image_width=16",
-    "--set",
-    "steps_per_epoch=25",
-    "--set",
-    "learning_starts=20",
-    "--set",
-    "batch_size=32",
-    "--set",
-    "hidden_sizes=32,32",
-    "--set",
-    "block_channels=8",
-    "--set",
-    "block_strides=2",
-    "--set",
-    "replay_capacity=1000",
-    "--set",
-    "updates_per_step=1",
-    "--set",
-    "progress=false",
-    "--set",
-    "eval_every=0",
-  ]
-  out = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=300)
-  assert out.returncode == 0, out.stderr[-3000:]
-  assert "done: 100 env steps" in out.stdout
-  records = read_jsonl(run)
-  assert [r["env_steps"] for r in records] == [50, 100]
-  assert all(np.isfinite(records[-1][k]) for k in ("loss/critic", "loss/actor", "perf/env_sps"))
-  assert (run / "checkpoints" / "100").exists() and (run / "perf.json").exists()
-
-
 def test_eval_on_a_run_without_checkpoints_is_a_one_line_error(tmp_path, capsys):
   from eval.__main__ import main as eval_main
 
