@@ -322,7 +322,10 @@ def load_agent(run_dir: Path, env, seed_index: int = 0, which: str = "final"):
   obs_shape = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs
   obs_example = jax.tree.map(lambda x: jnp.zeros((1,) + x.shape, x.dtype), obs_shape)
   agent = agents.get(config.algo)
-  template = agent.init(jax.random.PRNGKey(0), obs_example, env.action_size, config)
+  # The state's structure and shapes only (its values come from the checkpoint): no init to run.
+  template = jax.eval_shape(
+    lambda key: agent.init(key, obs_example, env.action_size, config), jax.random.PRNGKey(0)
+  )
   # Onto this process's first device, whatever mesh the run was saved from.
   device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
   stacked = jax.tree.map(
