@@ -318,6 +318,9 @@ def rollout_seeds(
 
   from eval import evaluate
 
+  which = (which,) if isinstance(which, str) else tuple(which)
+  if not which:
+    raise ValueError('rollout_seeds needs at least one agent set ("final", "val_best")')
   loaded = {w: [_load_agent(run_dir, env, i, w) for i in range(config.num_seeds)] for w in which}
   agent, first, _ = loaded[which[0]][0]
   # Each load builds its own template, whose static fields need not compare equal: stack the

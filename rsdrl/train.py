@@ -91,25 +91,33 @@ VAL_KEY = 2_000_003
 # initialisation with its threefry draws, the envs' reset, the buffer's allocation). On the CPU,
 # LLVM's optimisations take most of their compile time (a fusion critic's init: 10 s against
 # 1.9 s without them) and buy nothing for a program that runs once. The values agree up to
-# float rounding (a few params a few ulp apart; tests/test_networks.py), so a CPU run's initial
-# params differ in the last bit from those of the code before this option. Other backends
-# compile them as usual.
+# float rounding (about 2% of the params differ, by up to 4 ulp; tests/test_networks.py), so a
+# CPU run's initial params differ in their last bits from those of the code before this
+# option. Other backends compile them as usual.
 RUN_ONCE_OPTIONS = {"xla_backend_optimization_level": 0}
 
 
 class jit_once:
   """``jax.jit(fn, **jit_kwargs)`` for a function called once or a few times per process: on the
-  CPU backend each new argument signature is lowered and compiled with ``RUN_ONCE_OPTIONS``
-  (jax's persistent compilation cache applies as usual); elsewhere it is the plain ``jax.jit``."""
+  CPU backend each new signature of uncommitted array arguments is lowered and compiled with
+  ``RUN_ONCE_OPTIONS`` (jax's persistent compilation cache applies as usual). Every other call
+  (another backend, keyword arguments, committed arrays, which ``jax.jit`` would reshard, or
+  tracers) goes to the plain ``jax.jit``. No static arguments."""
 
   def __init__(self, fn: Callable, **jit_kwargs):
+    if {"static_argnums", "static_argnames"} & set(jit_kwargs):
+      raise ValueError("jit_once takes no static arguments: close over them instead")
     self.jitted = jax.jit(fn, **jit_kwargs)
     self._compiled: dict = {}
 
-  def __call__(self, *args):
-    if jax.default_backend() != "cpu":
-      return self.jitted(*args)
+  def __call__(self, *args, **kwargs):
     leaves, treedef = jax.tree.flatten(args)
+    if (
+      kwargs
+      or jax.default_backend() != "cpu"
+      or any(isinstance(x, jax.core.Tracer) or getattr(x, "committed", False) for x in leaves)
+    ):
+      return self.jitted(*args, **kwargs)
     signature = (treedef, tuple((jnp.shape(x), jnp.result_type(x)) for x in leaves))
     if signature not in self._compiled:
       self._compiled[signature] = self.jitted.lower(*args).compile(RUN_ONCE_OPTIONS)

@@ -89,15 +89,15 @@ def fusion_env():
 # Each file runs on one worker, so a module's fixtures (an env compiled once, a rollout) are
 # built once, not once per worker. Files go out longest first (their times in a cold-cache run
 # on the 2-core CPU, two workers, at 025c544: table 192 s, brax 189 s, train_cli 234 s less its
-# 104 s CarTrack fusion run, now the golden case, learning 100 s, golden 78 s plus about 20 s,
-# agents 87 s, env_camera 87 s, ...), so that no long file is left to run alone at the end
-# while the other worker idles.
+# 104 s CarTrack fusion run, now the golden case, golden 78 s plus about 40 s for that case and
+# 15 s for the DDPG one, learning 100 s, agents 87 s, env_camera 87 s, ...), so that no long
+# file is left to run alone at the end while the other worker idles.
 LONGEST_FIRST = (
   "test_table.py",
   "test_brax.py",
   "test_train_cli.py",
-  "test_learning.py",
   "test_golden.py",
+  "test_learning.py",
   "test_agents.py",
   "test_env_camera.py",
   "test_env_dynamics.py",

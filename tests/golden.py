@@ -55,6 +55,28 @@ CASES = {
     "eval_steps=12",
     *_COMMON,
   ],
+  # The probe env: DDPG on the sensor vector (its own losses, noise and target actor).
+  "probe_ddpg_sensor": [
+    "--algo",
+    "ddpg",
+    "--obs",
+    "sensor",
+    "--env",
+    "tests.probe_env:Probe",
+    "--num-envs",
+    "8",
+    "--steps",
+    "320",
+    "--set",
+    "steps_per_epoch=20",
+    "--set",
+    "learning_starts=64",
+    "--set",
+    "replay_capacity=2000",
+    "--set",
+    "eval_every=0",
+    *_COMMON,
+  ],
   # The real env, the paper's configuration: SAC on CarTrack's camera image fused with the
   # sensor (16x16 RGB-D), episodes ending within the run (short episodes).
   "cartrack_sac_fusion": [

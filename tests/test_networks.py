@@ -93,14 +93,21 @@ def test_residual_block_identity_shortcut_when_shapes_match():
 
 def test_run_once_compile_gives_the_params_of_jit():
   """``jit_once`` (the CPU compiles run-once programs without LLVM's optimisations) computes
-  what ``jax.jit`` computes up to float rounding (a few params up to 4 ulp apart: the truncated
-  normal's arithmetic is contracted differently): the trainer's init uses it."""
+  what ``jax.jit`` computes up to float rounding (about 2% of the params differ, by up to 4 ulp:
+  the truncated normal's arithmetic is contracted differently; the bound leaves room for other
+  CPUs): the trainer's init uses it."""
   nets = networks.make_networks("sensor", 2, CONFIG, actor_out_size=4, num_critics=2)
   obs, key = make_obs("sensor"), jax.random.PRNGKey(3)
   once = jit_once(nets.critic_init)
   fast, plain = once(key, obs), jax.jit(nets.critic_init)(key, obs)
-  jax.tree.map(lambda a, b: np.testing.assert_array_max_ulp(a, b, maxulp=4), fast, plain)
-  assert once(jax.random.PRNGKey(4), obs) is not None and len(once._compiled) == 1  # reused
+  jax.tree.map(lambda a, b: np.testing.assert_array_max_ulp(a, b, maxulp=8), fast, plain)
+  assert once(jax.random.PRNGKey(4), obs) is not None  # the same signature: compiled once
+  assert len(once._compiled) == (jax.default_backend() == "cpu")  # elsewhere: plain jax.jit
+  # A committed argument goes to jax.jit (which reshards it) and compiles nothing here.
+  once(jax.device_put(key, jax.devices()[0]), obs)
+  assert len(once._compiled) == (jax.default_backend() == "cpu")
+  with pytest.raises(ValueError, match="no static arguments"):
+    jit_once(nets.critic_init, static_argnums=1)
 
 
 def test_images_scaled_inside_network():
