@@ -89,10 +89,10 @@ VAL_KEY = 2_000_003
 
 # Compile options of programs that run once per run (the trainer's init: every network's
 # initialisation with its threefry draws, the envs' reset, the buffer's allocation). On the CPU,
-# LLVM's optimisations take most of their compile time (a fusion critic's init: 10 s against
-# 1.9 s without them) and buy nothing for a program that runs once. The values agree up to
-# float rounding (about 2% of the params differ, by up to 4 ulp; tests/test_networks.py), so a
-# CPU run's initial params differ in their last bits from those of the code before this
+# LLVM's optimisations take most of a network init's compile time and buy nothing for a program
+# that runs once (`RSDRL_COMPILE_LOG` in tests/conftest.py logs compile times). The values agree
+# up to float rounding (about 2% of the params differ, by up to 4 ulp; tests/test_networks.py),
+# so a CPU run's initial params differ in their last bits from those of the code before this
 # option. Other backends compile them as usual.
 RUN_ONCE_OPTIONS = {"xla_backend_optimization_level": 0}
 

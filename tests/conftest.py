@@ -85,6 +85,32 @@ def fusion_env():
   return env, jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step)), jax.jit(env.render)
 
 
+# ---- where the suite's time goes: RSDRL_COMPILE_LOG=DIR make test ---------------------------
+# Each worker appends "test, event, function, seconds" for every trace, lowering and XLA
+# compile of over 0.5 s to DIR/<pid>.tsv (jax.monitoring's duration events; a module or
+# session fixture's compiles are named after the test that first needs it, or the one before).
+if os.environ.get("RSDRL_COMPILE_LOG"):
+  import jax.monitoring
+
+  _compile_test = {"name": "(collection)"}
+  os.makedirs(os.environ["RSDRL_COMPILE_LOG"], exist_ok=True)
+  _compile_log = open(  # noqa: SIM115  (open for the whole session, line-buffered)
+    os.path.join(os.environ["RSDRL_COMPILE_LOG"], f"{os.getpid()}.tsv"), "a", buffering=1
+  )
+
+  def _log_compile(event, seconds, **kw):
+    if seconds > 0.5 and event.startswith("/jax/core/compile/"):
+      name = event.rsplit("/", 1)[-1]
+      _compile_log.write(f"{_compile_test['name']}\t{name}\t{kw.get('fun_name')}\t{seconds:.3f}\n")
+
+  jax.monitoring.register_event_duration_secs_listener(_log_compile)
+
+  @pytest.fixture(autouse=True)
+  def _name_compiles(request):
+    _compile_test["name"] = request.node.nodeid
+    yield
+
+
 # ---- scheduling over the xdist workers (`make test`: -n 2 --dist loadfile) --------------------
 # Each file runs on one worker, so a module's fixtures (an env compiled once, a rollout) are
 # built once, not once per worker. Files go out longest first (their times in a cold-cache run
