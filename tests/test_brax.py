@@ -179,6 +179,11 @@ def test_brax_ppo_trains_on_cartrack():
   brax's evaluator on our env (its metric sums) is checked once, in the SAC test below: the
   evaluator is the same for both trainers, and compiling it again here cost about a third of
   this test. `run_evals=False` makes brax report its training metrics instead.
+
+  Episodes of 3 steps inside 5-step unrolls: every env ends one episode and brax's own training
+  wrappers (`brax.envs.wrappers.training.wrap`: vmap, episode, auto-reset) reset it mid-unroll,
+  with PPO's loss reading their `truncation` flag. (This replaced a separate test that stepped
+  the env under those wrappers past its episode length: one MJX program fewer to compile.)
   """
   from brax.training.agents.ppo import networks as ppo_networks
   from brax.training.agents.ppo import train as ppo
@@ -188,7 +193,7 @@ def test_brax_ppo_trains_on_cartrack():
   make_policy, params, _ = ppo.train(
     env,
     num_timesteps=20,
-    episode_length=BRAX_EPISODE_LENGTH,
+    episode_length=3,
     num_envs=4,
     batch_size=4,
     num_minibatches=1,

@@ -53,22 +53,6 @@ def test_bad_names_and_values_fail_fast_with_valid_choices(name, overrides, matc
     envs.load(name, config_overrides=overrides)
 
 
-@pytest.mark.slow
-def test_brax_training_wrappers_accept_the_env():
-  from brax.envs.wrappers import training as brax_training
-
-  env = brax_training.wrap(
-    envs.load("CarTrack", config_overrides={"obs": "sensor"}), episode_length=5
-  )
-  state = jax.jit(env.reset)(jax.random.split(jax.random.PRNGKey(0), 4))
-  step = jax.jit(env.step)
-  for _ in range(6):
-    state = step(state, jnp.zeros((4, 2)))
-  assert state.obs.shape == (4, envs.SENSOR_SIZE)
-  assert np.all(np.isfinite(np.asarray(state.obs)))
-  assert "truncation" in state.info
-
-
 def test_make_builds_training_and_held_out_variants_of_any_spec():
   held_out = envs.make("CarTrack", {"obs": "sensor", "num_obstacles": 2}, held_out=True)
   assert (
