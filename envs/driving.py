@@ -206,6 +206,18 @@ def _cached_road_map(split: str, count: int, track_kwargs: tuple) -> track_lib.R
   return track_lib.build_road_map(bank)
 
 
+@functools.lru_cache(maxsize=8)
+def _shared_physics(model_settings: tuple, substeps: int):
+  """One jitted control period of MJX physics per car model: ``(mjx_data) -> mjx_data``, with
+  the model built from ``model_settings`` (`car.model`'s arguments) closed over. Every env with
+  the same model shares it, so jax traces MJX's step once per process rather than once per
+  program that steps an env (about 1 s of tracing each on the 2-core CPU; the train, validation
+  and held-out envs of a run are different env objects with the same model). Called inside
+  the caller's jit, it is a nested call that XLA inlines: the same compiled program."""
+  model = mjx.put_model(car.model(*model_settings))
+  return jax.jit(lambda d: jax.lax.fori_loop(0, substeps, lambda _, x: mjx.step(model, x), d))
+
+
 def _quat_yaw(yaw: jax.Array) -> jax.Array:
   return jnp.array([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)])
 
@@ -273,10 +285,15 @@ class CarTrack(Env):
   def __init__(self, config: Config | None = None):
     config = config or Config()
     self.config = config
-    self._mj_model = car.model(
-      config.num_obstacles, config.timestep, config.max_wheel_torque, config.obstacle_size
+    model_settings = (
+      config.num_obstacles,
+      config.timestep,
+      config.max_wheel_torque,
+      config.obstacle_size,
     )
+    self._mj_model = car.model(*model_settings)
     self._model = mjx.put_model(self._mj_model)
+    self._physics = _shared_physics(model_settings, config.substeps)
     mj_data = mujoco.MjData(self._mj_model)
     mujoco.mj_forward(self._mj_model, mj_data)
     self._template = mjx.put_data(self._mj_model, mj_data)
@@ -621,8 +638,7 @@ class CarTrack(Env):
   def physics_step(self, d: mjx.Data, ctrl: jax.Array) -> mjx.Data:
     """One control period of physics: `substeps` MJX steps under the actuator command `ctrl`
     (steer left, steer right, throttle left, throttle right)."""
-    d = d.replace(ctrl=ctrl)
-    return jax.lax.fori_loop(0, self.config.substeps, lambda _, x: mjx.step(self._model, x), d)
+    return self._physics(d.replace(ctrl=ctrl))
 
   def camera_pose(self, d: mjx.Data) -> tuple[jax.Array, jax.Array]:
     """(origin (3,), chassis rotation (3, 3)) of the camera in the world frame."""
