@@ -1,4 +1,4 @@
-"""CarTrack under jit and vmap, the registry, errors, envs.make, brax wrappers."""
+"""CarTrack under jit and vmap, the registry, errors, envs.make (brax wrappers: the PPO test)."""
 
 import jax
 import jax.numpy as jnp
