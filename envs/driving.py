@@ -207,14 +207,20 @@ def _cached_road_map(split: str, count: int, track_kwargs: tuple) -> track_lib.R
 
 
 @functools.lru_cache(maxsize=8)
+def _shared_mjx_model(model_settings: tuple) -> mjx.Model:
+  """The MJX car model built from ``model_settings`` (`car.model`'s arguments), once per process."""
+  return mjx.put_model(car.model(*model_settings))
+
+
+@functools.lru_cache(maxsize=8)
 def _shared_physics(model_settings: tuple, substeps: int):
   """One jitted control period of MJX physics per car model: ``(mjx_data) -> mjx_data``, with
-  the model built from ``model_settings`` (`car.model`'s arguments) closed over. Every env with
-  the same model shares it, so jax traces MJX's step once per process rather than once per
-  program that steps an env (about 1 s of tracing each on the 2-core CPU; the train, validation
-  and held-out envs of a run are different env objects with the same model). Called inside
-  the caller's jit, it is a nested call that XLA inlines: the same compiled program."""
-  model = mjx.put_model(car.model(*model_settings))
+  that model (`_shared_mjx_model`) closed over. Every env with the same model shares it, so jax
+  traces MJX's step once per process rather than once per program that steps an env (about 1 s
+  of tracing each on the 2-core CPU; the train, validation and held-out envs of a run are
+  different env objects with the same model). Called inside the caller's jit, it is a nested
+  call that XLA inlines: the same compiled program."""
+  model = _shared_mjx_model(model_settings)
   return jax.jit(lambda d: jax.lax.fori_loop(0, substeps, lambda _, x: mjx.step(model, x), d))
 
 
@@ -292,7 +298,7 @@ class CarTrack(Env):
       config.obstacle_size,
     )
     self._mj_model = car.model(*model_settings)
-    self._model = mjx.put_model(self._mj_model)
+    self._model = _shared_mjx_model(model_settings)  # the model its physics steps
     self._physics = _shared_physics(model_settings, config.substeps)
     mj_data = mujoco.MjData(self._mj_model)
     mujoco.mj_forward(self._mj_model, mj_data)
