@@ -216,10 +216,10 @@ def _shared_mjx_model(model_settings: tuple) -> mjx.Model:
 def _shared_physics(model_settings: tuple, substeps: int):
   """One jitted control period of MJX physics per car model: ``(mjx_data) -> mjx_data``, with
   that model (`_shared_mjx_model`) closed over. Every env with the same model shares it, so jax
-  traces MJX's step once per process rather than once per program that steps an env (about 1 s
-  of tracing each on the 2-core CPU; the train, validation and held-out envs of a run are
-  different env objects with the same model). Called inside the caller's jit, it is a nested
-  call that XLA inlines: the same compiled program."""
+  traces MJX's step once per process rather than once per program that steps an env (the train,
+  validation and held-out envs of a run are different env objects with the same model; trace
+  times per test: `RSDRL_COMPILE_LOG=DIR make test`). Called inside the caller's jit, it is a
+  nested call that XLA inlines: the same compiled program."""
   model = _shared_mjx_model(model_settings)
   return jax.jit(lambda d: jax.lax.fori_loop(0, substeps, lambda _, x: mjx.step(model, x), d))
 
