@@ -38,12 +38,14 @@ PARTS = {
     + ["--variants", "baseline", "fast", "fast_flat", "--sweep-batch", "--profile", "10"],
     100,
   ),
-  # The same for one scan of 50 env steps at 16,384 envs: physics alone and the fusion step.
+  # The same for one scan of 50 env steps at 16,384 envs: physics alone, the fusion step, and
+  # the fusion step with three obstacles (where the closed-form box casts' cost shows).
   "env_profile": (
     "bench_env_gpu_profile.json",
     "eval.bench_env",
-    ["--batch", "16384", "--steps", "50", "--cases", "physics", "fusion", "--profile", "1"],
-    80,
+    ["--batch", "16384", "--steps", "50", "--cases", "physics", "fusion", "fusion_obstacles"]
+    + ["--profile", "1"],
+    110,
   ),
   "time_to_agent": (
     "bench_gpu_time_to_agent.json",
