@@ -17,7 +17,8 @@ import importlib
 import sys
 import typing
 import warnings
-from typing import Any, Mapping
+from typing import Any
+from collections.abc import Mapping
 
 from brax import envs as brax_envs
 
@@ -142,19 +143,19 @@ for _name in _REGISTRY:
   )
 
 __all__ = [
-  "AutoReset",
-  "CarTrack",
-  "Config",
   "EPISODE_METRICS",
   "OBS_MODES",
   "SENSOR_SIZE",
+  "AutoReset",
+  "CarTrack",
+  "Config",
+  "config_types",
   "default_config",
   "held_out_overrides",
-  "validation_overrides",
-  "config_types",
   "load",
   "make",
   "make_config",
   "names",
+  "validation_overrides",
   "wrap_for_training",
 ]

@@ -23,7 +23,8 @@ the ray from the camera [m], clipped to `max_depth`; rays that hit nothing (sky)
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp

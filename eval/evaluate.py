@@ -17,8 +17,8 @@ routes are counted and keep their driven steps in every statistic; none is dropp
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import jax
 import jax.numpy as jnp

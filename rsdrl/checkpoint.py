@@ -27,8 +27,8 @@ step. ``load_agent(..., which="val_best")`` reads it.
 from __future__ import annotations
 
 import shutil
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable, Optional
 
 import jax
 import jax.numpy as jnp
@@ -197,7 +197,7 @@ def _corrupt_message(run_dir: Path, step: int, error: Exception, which: str = "f
   )
 
 
-def read_meta(run_dir: Path, fallback: bool = False) -> Optional[dict]:
+def read_meta(run_dir: Path, fallback: bool = False) -> dict | None:
   """The newest step's metadata, or None when the run has no checkpoint. Raises
   CorruptCheckpoint when the newest step cannot be read, unless ``fallback``: then the newest
   readable step's (RunError when none is readable)."""

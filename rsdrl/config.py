@@ -66,7 +66,7 @@ class Config:
   env: str = _key("CarTrack", "env name in the envs registry, or MODULE:NAME")
   seed: int = _key(0, "random seed", "nonneg")
   num_seeds: int = _key(1, "independent seeds trained side by side under vmap", "pos")
-  devices: Optional[int] = _key(
+  devices: int | None = _key(
     None,
     "devices of the data mesh (envs and replay split over them, gradients averaged). None: all "
     "devices of every host; N: the first N (num_envs and batch_size must divide by it)",
@@ -74,36 +74,36 @@ class Config:
   )
 
   # Budget and loop shape.
-  total_steps: Optional[int] = _key(None, "budget: env transitions over all envs (one seed)", "pos")
-  total_episodes: Optional[int] = _key(
+  total_steps: int | None = _key(None, "budget: env transitions over all envs (one seed)", "pos")
+  total_episodes: int | None = _key(
     None,
     "budget in finished episodes per seed: a seed that has finished this many keeps its agent "
     "as it was then (no more updates), and training stops at the first epoch end where every "
     "seed has",
     "pos",
   )
-  num_envs: Optional[int] = _key(None, "parallel envs per seed, over all devices", "pos")
-  steps_per_epoch: Optional[int] = _key(
+  num_envs: int | None = _key(None, "parallel envs per seed, over all devices", "pos")
+  steps_per_epoch: int | None = _key(
     None,
     "vectorised env steps per epoch (logging, eval and checkpoints happen between epochs)",
     "pos",
   )
-  chunk_steps: Optional[int] = _key(
+  chunk_steps: int | None = _key(
     None,
     "vectorised env steps per jitted call; a stop request (SIGINT/SIGTERM) is seen between calls. "
     "None: the largest divisor of steps_per_epoch that is at most 10",
     "pos",
   )
-  updates_per_step: Optional[int] = _key(None, "gradient steps per vectorised env step", "pos")
-  learning_starts: Optional[int] = _key(
+  updates_per_step: int | None = _key(None, "gradient steps per vectorised env step", "pos")
+  learning_starts: int | None = _key(
     None, "env transitions of uniform random actions before learning starts", "nonneg"
   )
-  batch_size: Optional[int] = _key(None, "transitions per gradient step", "pos")
+  batch_size: int | None = _key(None, "transitions per gradient step", "pos")
 
   # Optimisation (paper: Adam, lr 1e-4).
   learning_rate: float = _key(1e-4, "Adam learning rate of the actor (paper: 1e-4)", "pos")
-  critic_learning_rate: Optional[float] = _key(None, "None: learning_rate", "pos")
-  alpha_learning_rate: Optional[float] = _key(None, "None: learning_rate", "pos")
+  critic_learning_rate: float | None = _key(None, "None: learning_rate", "pos")
+  alpha_learning_rate: float | None = _key(None, "None: learning_rate", "pos")
   discount: float = _key(0.99, "discount gamma", "unit")
   tau: float = _key(0.005, "Polyak factor: target <- (1 - tau) target + tau online", "frac")
   max_grad_norm: float = _key(0.0, "global gradient-norm clip; 0: no clipping", "nonneg")
@@ -111,7 +111,7 @@ class Config:
   # SAC.
   init_alpha: float = _key(1.0, "initial SAC temperature alpha", "pos")
   learn_alpha: bool = _key(True, "tune alpha towards target_entropy (False: alpha fixed)")
-  target_entropy: Optional[float] = _key(None, "None: -action_size (-2 on CarTrack)")
+  target_entropy: float | None = _key(None, "None: -action_size (-2 on CarTrack)")
   # DDPG.
   exploration_noise: float = _key(0.1, "std of DDPG's Gaussian action noise", "nonneg")
 
@@ -136,8 +136,8 @@ class Config:
   flat_optimizer: bool = _key(False, "Adam on one flat vector per network (optax.flatten)")
 
   # Replay.
-  replay_capacity: Optional[int] = _key(None, "replay transitions over all envs of a seed", "pos")
-  checkpoint_buffer: Optional[bool] = _key(
+  replay_capacity: int | None = _key(None, "replay transitions over all envs of a seed", "pos")
+  checkpoint_buffer: bool | None = _key(
     None, "save the replay buffer and env state in checkpoints (exact resume). None: when <= 1 GiB"
   )
 
@@ -162,7 +162,7 @@ class Config:
   def __post_init__(self):
     _validate(self)
 
-  def replace(self, **kwargs) -> "Config":
+  def replace(self, **kwargs) -> Config:
     return dataclasses.replace(self, **kwargs)
 
   def to_dict(self) -> dict:
@@ -171,7 +171,7 @@ class Config:
     return d
 
   @classmethod
-  def from_dict(cls, d: dict) -> "Config":
+  def from_dict(cls, d: dict) -> Config:
     d = {k: v for k, v in d.items() if k in FIELDS}
     d["env_overrides"] = tuple(sorted(dict(d.get("env_overrides", {})).items()))
     for name, value in d.items():

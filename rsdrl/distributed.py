@@ -15,7 +15,7 @@ anything touches a jax backend (``jax.devices()``, ``jax.default_backend()``, an
 from __future__ import annotations
 
 import os
-from typing import Mapping
+from collections.abc import Mapping
 
 import jax
 

@@ -30,7 +30,8 @@ Speed options (``rsdrl.agent_lib.LearnerOptions``), none of which changes the fu
 from __future__ import annotations
 
 import functools
-from typing import Any, Callable, NamedTuple, Optional, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any, NamedTuple
 
 import flax.linen as nn
 import jax
@@ -54,7 +55,7 @@ class ResidualBlock(nn.Module):
   features: int
   conv: ModuleDef
   act: Callable
-  norm: Optional[ModuleDef] = None
+  norm: ModuleDef | None = None
   strides: int = 1
   num_convs: int = 2
 
@@ -253,7 +254,7 @@ def make_networks(
   actor_out_size: int,
   num_critics: int,
   dtype: Any = None,
-  fused_critics: Optional[bool] = None,
+  fused_critics: bool | None = None,
 ) -> Networks:
   """Builds the encoder, critic and actor from ``config`` (a ``rsdrl.config.Config``).
   ``dtype`` / ``fused_critics`` default to the config's ``compute_dtype`` / ``fused_critics``."""

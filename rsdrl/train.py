@@ -33,7 +33,8 @@ for the envs whose episode ended.
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -161,7 +162,7 @@ def make_mesh(devices: int | None = None) -> Mesh:
   return Mesh(np.array(available[: devices or len(available)]), (DATA,))
 
 
-def state_shardings(mesh: Mesh, state) -> "TrainState":
+def state_shardings(mesh: Mesh, state) -> TrainState:
   """Where each leaf of a ``TrainState`` (or its shape) lives: env axes split over ``data``
   (env state and tallies ``(num_seeds, num_envs, ...)``, buffer rows ``(num_seeds, capacity,
   num_envs, ...)``), everything else (agent, keys, counters) replicated."""
