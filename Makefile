@@ -37,12 +37,15 @@ comma := ,
 
 install: $(STAMP)  ## create .venv and install the project (EXTRAS=cuda for a GPU)
 
-# `$(call given,VAR,--option)`: the option, except on RESUME=1 where VAR has its default here (a
-# resumed run keeps the algo, obs, env and seed of its checkpoint unless they are given).
-given = $(if $(and $(filter 1,$(RESUME)),$(filter file,$(origin $(1)))),,$(2) $($(1)))
+# `$(call given,VAR,--option,key)`: the option, except where VAR has its default here and either
+# RESUME=1 (a resumed run keeps the algo, obs, env and seed of its checkpoint unless they are
+# given) or OVERRIDES sets the same key (OVERRIDES="seed=1" is SEED=1).
+overridden = $(filter $(1)=%,$(OVERRIDES))
+given = $(if $(and $(filter file,$(origin $(1))),$(or $(filter 1,$(RESUME)),$(call overridden,$(3)))),,$(2) $($(1)))
 train: $(STAMP)  ## train an agent: ALGO=sac|ddpg OBS=fusion|image|sensor SEED STEPS NUM_ENVS DEVICES=all|N RUN RESUME=1 PROTOCOL=paper OVERRIDES="key=value ..."
-	$(PY) -m train $(call given,ALGO,--algo) $(call given,OBS,--obs) $(call given,ENV,--env) \
-	  $(call given,SEED,--seed) --devices $(DEVICES) \
+	$(PY) -m train $(call given,ALGO,--algo,algo) $(call given,OBS,--obs,obs) \
+	  $(call given,ENV,--env,env) $(call given,SEED,--seed,seed) \
+	  $(if $(and $(filter file,$(origin DEVICES)),$(call overridden,devices)),,--devices $(DEVICES)) \
 	  $(if $(STEPS),--steps $(STEPS)) $(if $(NUM_ENVS),--num-envs $(NUM_ENVS)) \
 	  $(if $(RUN),--run $(RUN)) $(if $(filter 1,$(RESUME)),--resume) $(if $(PROTOCOL),--protocol $(PROTOCOL)) \
 	  $(foreach o,$(OVERRIDES),--set $(o))

@@ -386,12 +386,19 @@ def test_only_checkpoint_corrupt_is_a_clear_error(tmp_path, probe, capsys):
 def test_folder_without_checkpoint_and_unwritable_folder(tmp_path, capsys):
   run = tmp_path / "run"
   run.mkdir()
-  (run / "config.json").write_text("{}")  # killed before its first save
+  # Killed before its first save: the folder has the config.json the run started with.
+  parser = cli.build_parser()
+  started = cli.make_config(parser.parse_args(PROBE + SMALL + ["--seed", "5"]), parser)[0]
+  (run / "config.json").write_text(json.dumps(started.to_dict()))
   assert cli.main(PROBE + SMALL + ["--steps", "160", "--run", str(run)]) == 1
   assert "a folder without a checkpoint yet starts again" in capsys.readouterr().err
-  assert cli.main(PROBE + SMALL + ["--steps", "160", "--run", str(run), "--resume"]) == 0
+  # Resumed with none of its options (as `make train RUN=... RESUME=1` does): it starts again
+  # under that config, not the defaults.
+  assert cli.main(["--steps", "160", "--run", str(run), "--resume"]) == 0
   assert "no checkpoint yet: starting from the beginning" in capsys.readouterr().out
   assert [r["env_steps"] for r in read_jsonl(run)] == [160]
+  kept = json.loads((run / "config.json").read_text())
+  assert type(started).from_dict(kept) == started.replace(total_steps=160)
   blocker = tmp_path / "a_file"
   blocker.write_text("")
   assert cli.main(PROBE + SMALL + ["--steps", "160", "--run", str(blocker / "run")]) == 1

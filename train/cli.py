@@ -9,6 +9,7 @@ folder, checkpoint compatibility) happens before anything is compiled.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 import time
@@ -198,6 +199,17 @@ def _set_value(pairs, key: str):
   return texts[-1] if texts else None
 
 
+def _read_config_json(run_dir: Path, parser) -> dict | None:
+  """A run folder's config.json (written when the run started), or None where it has none."""
+  path = run_dir / "config.json"
+  if not path.is_file():
+    return None
+  try:
+    return json.loads(path.read_text())
+  except (OSError, ValueError) as e:
+    parser.error(f"--resume: cannot read {path}: {e}; its files are left as they are")
+
+
 def make_config(args, parser) -> tuple[Config, Path]:
   """The resolved config and the run folder, from the options (and a resumed run's config)."""
   from rsdrl import checkpoint
@@ -218,13 +230,16 @@ def make_config(args, parser) -> tuple[Config, Path]:
       meta = checkpoint.read_meta(run_dir, fallback=True)
     except checkpoint.RunError as e:
       parser.error(str(e))
-    if meta is not None:
+    # A run stopped before its first checkpoint keeps the config it was started with (its
+    # config.json): resuming it starts again from the beginning under that config.
+    stored = meta["config"] if meta is not None else _read_config_json(run_dir, parser)
+    if stored is not None:
       if args.protocol is not None:
         parser.error(
           f"--protocol {args.protocol} with --resume: a resumed run keeps the config of its "
           "checkpoint (change single keys with --set), or start a new --run with the protocol"
         )
-      base = Config.from_dict(meta["config"])
+      base = Config.from_dict(stored)
   env_spec = args.env or base.env
   try:
     agent_overrides, env_overrides = parse_overrides(args.set, env_spec)
