@@ -247,15 +247,29 @@ def make_config(protocol: dict, part: Part):
   return resolve(config), by_episodes
 
 
+class Interrupted(Exception):
+  """A user's SIGINT / SIGTERM stopped a part's training: no part is recorded or started."""
+
+  def __init__(self, signame: str):
+    super().__init__(signame)
+    self.signum = int(signal.Signals[signame])
+
+
 class _TimeLimit:
-  """After `seconds`, sends this process SIGTERM: the training loop then saves and stops."""
+  """After `seconds`, sends this process SIGTERM: the training loop then saves and stops.
+  `fired` tells that stop from a user's signal."""
 
   def __init__(self, seconds: float | None):
     self.seconds = seconds
+    self.fired = False
+
+  def _fire(self, *_):
+    self.fired = True
+    os.kill(os.getpid(), signal.SIGTERM)
 
   def __enter__(self):
     if self.seconds:
-      self._old = signal.signal(signal.SIGALRM, lambda *_: os.kill(os.getpid(), signal.SIGTERM))
+      self._old = signal.signal(signal.SIGALRM, self._fire)
       signal.setitimer(signal.ITIMER_REAL, max(self.seconds, 1.0))
     return self
 
@@ -405,11 +419,20 @@ def run_part(
     shutil.rmtree(run_dir)  # an unfinished attempt: parts restart from scratch
   log(f"part {part.name}: {config.algo}/{config.obs}, seeds {part.seeds}, {run_dir}")
   start = time.perf_counter()
-  with _TimeLimit(time_limit):
-    result = run(config, env, run_dir, log=log, eval_env=eval_env, val_env=val_env)
+  # A part is never resumed (an unfinished attempt restarts), so the loop's stop line gets no
+  # "--resume" hint; the lines below say what happens to the part.
+  with _TimeLimit(time_limit) as limit:
+    result = run(config, env, run_dir, log=log, eval_env=eval_env, val_env=val_env, resume_hint="")
   train_s = time.perf_counter() - start
   episodes_per_seed = result["episodes"] / config.num_seeds
   stopped = result["perf"].get("stopped_by")
+  if stopped is not None and not limit.fired:
+    log(
+      f"part {part.name}: stopped by {stopped} after {episodes_per_seed:.0f} episodes/seed; "
+      "not recorded, and no further part starts (a part trains again from the beginning "
+      "the next time it runs)"
+    )
+    raise Interrupted(stopped)
   complete = stopped is None and (
     not by_episodes or episodes_per_seed >= protocol["episodes"] - 1e-9
   )
@@ -466,7 +489,7 @@ def run_part(
       else "; validation-best "
       + ", ".join(f"{s['summary']['rmse_mean']:.3f}" for s in val_best["eval"])
     )
-    + ("" if complete else " (incomplete)")
+    + ("" if complete else " (incomplete: --redo-incomplete trains it again)")
   )
   return payload
 
@@ -993,6 +1016,9 @@ def main(argv=None) -> int:
   except (RunError, MemoryError) as e:  # a part's run refused (folder, memory)
     print(f"error: {e}", file=sys.stderr)
     return 1
+  except Interrupted as e:
+    print(f"stopped by {e}: the table's report was not rewritten", file=sys.stderr)
+    return 128 + e.signum
   return 0
 
 

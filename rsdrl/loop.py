@@ -298,11 +298,13 @@ def run(
   log_debug: Callable = lambda msg: None,
   eval_env=None,
   val_env=None,
+  resume_hint: str = "; resume with --resume",
 ) -> dict:
   """Trains ``config`` on ``env`` (training-wrapped) into ``run_dir``; returns the final metrics.
   The periodic ``eval/*`` metrics come from ``eval_env`` (default: ``env``); with ``val_every``
   the ``val/*`` validations from ``val_env`` (the validation layouts), which choose each seed's
-  validation-best agent (``RUN/val_best/``, beside each checkpoint)."""
+  validation-best agent (``RUN/val_best/``, beside each checkpoint). ``resume_hint`` ends the
+  line logged when a SIGINT / SIGTERM stops the run (``perf["stopped_by"]`` names it)."""
   run_dir = Path(run_dir)
   if not config.resolved:
     config = presets.resolve(config)
@@ -448,8 +450,7 @@ def run(
           stopped_by = signal.Signals(stop.signum).name
           last_saved = save(epoch_i, {"partial_chunks": [_to_json(c) for c in chunks]})
           log(
-            f"\n{stopped_by}: saved a checkpoint at env step {env_steps} in {run_dir}; "
-            "resume with --resume"
+            f"\n{stopped_by}: saved a checkpoint at env step {env_steps} in {run_dir}{resume_hint}"
           )
           break
         metrics_host = epoch_metrics(chunks, sizes.updates_per_step)
@@ -505,8 +506,7 @@ def run(
         if stopping:
           stopped_by = signal.Signals(stop.signum).name
           log(
-            f"\n{stopped_by}: saved a checkpoint at env step {env_steps} in {run_dir}; "
-            "resume with --resume"
+            f"\n{stopped_by}: saved a checkpoint at env step {env_steps} in {run_dir}{resume_hint}"
           )
           break
         if enough:

@@ -1,6 +1,7 @@
 """Table I under one protocol: the sensor variants, the per-step statistics, the table driver."""
 
 import json
+import signal
 
 import jax
 import jax.numpy as jnp
@@ -367,3 +368,27 @@ def test_no_part_starts_without_time_for_it(tmp_path):
   )
   assert any("stopping before part sac-fusion.s0" in m for m in logs)
   assert not (tmp_path / "runs").exists() and not (tmp_path / "t" / "parts").exists()
+
+
+def test_a_users_signal_stops_the_table(tmp_path, monkeypatch, capsys):
+  """A SIGINT / SIGTERM that stopped a part's training (not the table's own time limit) records
+  no part, starts no further part, and exits 128 + the signal; the run's loop is replaced by one
+  that reports such a stop."""
+  real_run, config_cls, resolve = table._train_api()
+  calls = []
+
+  def stopped_run(config, env, run_dir, **kw):
+    calls.append((run_dir.name, kw["resume_hint"]))
+    return {"episodes": 0, "env_steps": 0, "perf": {"stopped_by": "SIGINT"}, "metrics": {}}
+
+  monkeypatch.setattr(table, "_train_api", lambda: (stopped_run, config_cls, resolve))
+  out, runs = tmp_path / "t", tmp_path / "runs"
+  argv = ["--small", "--part", "sac-sensor", "--part", "ddpg-sensor"]
+  assert table.main([*argv, "--out", str(out), "--runs", str(runs)]) == 128 + signal.SIGINT
+  assert calls == [("sac-sensor.s0-1", "")]  # the loop's stop line: no --resume hint
+  assert not (out / "parts").exists()
+  captured = capsys.readouterr()
+  assert "part sac-sensor.s0-1: stopped by SIGINT after 0 episodes/seed; not recorded" in (
+    captured.out
+  )
+  assert "stopped by SIGINT: the table's report was not rewritten" in captured.err

@@ -383,7 +383,7 @@ def test_only_checkpoint_corrupt_is_a_clear_error(tmp_path, probe, capsys):
   assert (run / "metrics.jsonl").exists() and (run / "checkpoints" / "160").is_dir()
 
 
-def test_folder_without_checkpoint_and_unwritable_folder(tmp_path, capsys):
+def test_folder_without_checkpoint_and_unwritable_folder(tmp_path, capsys, monkeypatch):
   run = tmp_path / "run"
   run.mkdir()
   # Killed before its first save: the folder has the config.json the run started with.
@@ -399,6 +399,14 @@ def test_folder_without_checkpoint_and_unwritable_folder(tmp_path, capsys):
   assert [r["env_steps"] for r in read_jsonl(run)] == [160]
   kept = json.loads((run / "config.json").read_text())
   assert type(started).from_dict(kept) == started.replace(total_steps=160)
+  # A run stopped by a signal says so and exits 128 + the signal, not 0 with "done:".
+  Interrupt(monkeypatch, at=1)
+  stopped = tmp_path / "stopped"
+  assert cli.main(PROBE + SMALL + ["--steps", "160", "--run", str(stopped)]) == 143
+  out = capsys.readouterr().out
+  assert f"SIGTERM: saved a checkpoint at env step 80 in {stopped}; resume with --resume" in out
+  assert "stopped by SIGTERM: 80 env steps" in out and "done:" not in out
+  monkeypatch.undo()
   blocker = tmp_path / "a_file"
   blocker.write_text("")
   assert cli.main(PROBE + SMALL + ["--steps", "160", "--run", str(blocker / "run")]) == 1

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import signal
 import sys
 import time
 import typing
@@ -317,9 +318,13 @@ def main(argv=None) -> int:
   if perf is None:
     return 0
   ret = result["metrics"].get("train/episode_return")
+  stopped = perf.get("stopped_by")
   print(
-    f"done: {result['env_steps']:,} env steps, {result['episodes']:,} episodes"
+    ("done" if stopped is None else f"stopped by {stopped}")
+    + f": {result['env_steps']:,} env steps, {result['episodes']:,} episodes"
     + ("" if ret is None or not math.isfinite(ret) else f", last mean return {ret:.3f}")
     + f", {perf['env_sps']:.0f} env steps/s, {perf['grad_sps']:.0f} grad steps/s on {perf['device']}"
   )
-  return 0
+  # A stopped run exits as the signal's default action would (130 for SIGINT, 143 for
+  # SIGTERM), so that a script tells it from a finished one.
+  return 0 if stopped is None else 128 + int(signal.Signals[stopped])
