@@ -149,7 +149,10 @@ def build_parser() -> argparse.ArgumentParser:
     "--obs",
     choices=envs.OBS_MODES,
     default=None,
-    help="observation: camera + tracking sensor, camera only, or sensor only (default: fusion)",
+    help=(
+      "observation: camera + tracking sensor, camera only, or sensor only (default: fusion; "
+      "`make train` passes sensor where nvidia-smi finds no GPU)"
+    ),
   )
   parser.add_argument(
     "--env", default=None, help="env name in the envs registry (default: CarTrack)"
@@ -302,6 +305,13 @@ def main(argv=None) -> int:
     parser.error(f"env: {e}")
   import jax
 
+  if config.total_steps <= config.learning_starts:
+    print(
+      f"warning: total_steps {config.total_steps:,} is not above learning_starts "
+      f"{config.learning_starts:,}: the run collects random transitions and makes no gradient "
+      "step (raise --steps, or --set learning_starts=N)",
+      file=sys.stderr,
+    )
   devices = config.devices or jax.device_count()
   print(
     f"run {run_dir}: {config.algo} / {config.obs} on {config.env}, {config.total_steps:,} steps, "
