@@ -209,9 +209,12 @@ def _read_config_json(run_dir: Path, parser) -> dict | None:
   if not path.is_file():
     return None
   try:
-    return json.loads(path.read_text())
+    stored = json.loads(path.read_text())
   except (OSError, ValueError) as e:
     parser.error(f"--resume: cannot read {path}: {e}; its files are left as they are")
+  if not isinstance(stored, dict):
+    parser.error(f"--resume: {path} holds no config (a JSON object of config keys)")
+  return stored
 
 
 def make_config(args, parser) -> tuple[Config, Path]:
