@@ -374,7 +374,7 @@ def test_a_users_signal_stops_the_table(tmp_path, monkeypatch, capsys):
   """A SIGINT / SIGTERM that stopped a part's training (not the table's own time limit) records
   no part, starts no further part, and exits 128 + the signal; the run's loop is replaced by one
   that reports such a stop."""
-  real_run, config_cls, resolve = table._train_api()
+  _, config_cls, resolve = table._train_api()
   calls = []
 
   def stopped_run(config, env, run_dir, **kw):
