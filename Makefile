@@ -37,15 +37,15 @@ comma := ,
 
 install: $(STAMP)  ## create .venv and install the project (EXTRAS=cuda for a GPU)
 
-# `$(call given,VAR,--option,key)`: the option, except where VAR has its default here and either
-# RESUME=1 (a resumed run keeps the algo, obs, env and seed of its checkpoint unless they are
-# given) or OVERRIDES sets the same key (OVERRIDES="seed=1" is SEED=1).
-overridden = $(filter $(1)=%,$(OVERRIDES))
-given = $(if $(and $(filter file,$(origin $(1))),$(or $(filter 1,$(RESUME)),$(call overridden,$(3)))),,$(2) $($(1)))
+# `$(call option,VAR,--option,key)`: the option, except where VAR has its default here and
+# OVERRIDES sets the same key (OVERRIDES="seed=1" is SEED=1). `given` also leaves it out on
+# RESUME=1 (a resumed run keeps the algo, obs, env and seed of its checkpoint unless given).
+default = $(filter file,$(origin $(1)))
+option = $(if $(and $(call default,$(1)),$(filter $(3)=%,$(OVERRIDES))),,$(2) $($(1)))
+given = $(if $(and $(call default,$(1)),$(filter 1,$(RESUME))),,$(call option,$(1),$(2),$(3)))
 train: $(STAMP)  ## train an agent: ALGO=sac|ddpg OBS=fusion|image|sensor SEED STEPS NUM_ENVS DEVICES=all|N RUN RESUME=1 PROTOCOL=paper OVERRIDES="key=value ..."
 	$(PY) -m train $(call given,ALGO,--algo,algo) $(call given,OBS,--obs,obs) \
-	  $(call given,ENV,--env,env) $(call given,SEED,--seed,seed) \
-	  $(if $(and $(filter file,$(origin DEVICES)),$(call overridden,devices)),,--devices $(DEVICES)) \
+	  $(call given,ENV,--env,env) $(call given,SEED,--seed,seed) $(call option,DEVICES,--devices,devices) \
 	  $(if $(STEPS),--steps $(STEPS)) $(if $(NUM_ENVS),--num-envs $(NUM_ENVS)) \
 	  $(if $(RUN),--run $(RUN)) $(if $(filter 1,$(RESUME)),--resume) $(if $(PROTOCOL),--protocol $(PROTOCOL)) \
 	  $(foreach o,$(OVERRIDES),--set $(o))

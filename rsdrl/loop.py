@@ -348,6 +348,13 @@ def run(
       raise
     raise RunError(str(e)) from None
   sizes = trainer.sizes
+  if sizes.random_iters >= sizes.num_epochs * sizes.steps_per_epoch:
+    log(
+      f"warning: the budget ({sizes.num_epochs * sizes.steps_per_epoch * sizes.num_envs:,} env "
+      f"steps in whole epochs) ends within the random steps before learning_starts "
+      f"({config.learning_starts:,}): the run makes no gradient step (raise --steps, or "
+      "--set learning_starts=N)"
+    )
   with_data = checkpoint.saves_data(config, sizes.replay_bytes)
 
   from tensorboardX import SummaryWriter

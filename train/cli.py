@@ -308,13 +308,6 @@ def main(argv=None) -> int:
     parser.error(f"env: {e}")
   import jax
 
-  if config.total_steps <= config.learning_starts:
-    print(
-      f"warning: total_steps {config.total_steps:,} is not above learning_starts "
-      f"{config.learning_starts:,}: the run collects random transitions and makes no gradient "
-      "step (raise --steps, or --set learning_starts=N)",
-      file=sys.stderr,
-    )
   devices = config.devices or jax.device_count()
   print(
     f"run {run_dir}: {config.algo} / {config.obs} on {config.env}, {config.total_steps:,} steps, "
