@@ -112,6 +112,8 @@ def main(argv=None):
           "routes": args.routes,
           "split": args.split,
           "agent": args.agent,
+          # The env step of the checkpoint scored: a later resume makes this file stale.
+          "checkpoint_step": checkpoint.steps(Path(run), args.agent)[0],
           "device": str(jax.devices()[0]),
         },
       )

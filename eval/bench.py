@@ -610,7 +610,9 @@ def bench_time_to_agent(args) -> dict:
 
 def parse_args(argv=None):
   p = argparse.ArgumentParser(
-    description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    prog="python -m eval.bench",
+    description=__doc__,
+    formatter_class=argparse.RawDescriptionHelpFormatter,
   )
   p.add_argument("--tiny", action="store_true", help="tiny CPU sizes (the schema test)")
   p.add_argument("--algos", nargs="+", default=None, choices=["sac", "ddpg"])

@@ -160,7 +160,9 @@ def main(argv=None):
 
   keep_command_buffers(sys.argv[1:] if argv is None else argv)  # before jax's backend is up
   parser = argparse.ArgumentParser(
-    description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    prog="python -m eval.bench_env",
+    description=__doc__,
+    formatter_class=argparse.RawDescriptionHelpFormatter,
   )
   gpu = jax.default_backend() == "gpu"
   parser.add_argument(

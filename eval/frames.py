@@ -24,7 +24,9 @@ def upscale(image: np.ndarray, factor: int) -> np.ndarray:
 
 def main(argv=None):
   parser = argparse.ArgumentParser(
-    description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    prog="python -m eval.frames",
+    description=__doc__,
+    formatter_class=argparse.RawDescriptionHelpFormatter,
   )
   parser.add_argument("--out", default="docs/frames")
   parser.add_argument("--size", type=int, default=64)

@@ -937,6 +937,11 @@ def run_table(
       raise ValueError(f"unknown part(s) {unknown}{also}; valid: {', '.join(sorted(known))}")
   for part in todo:
     if part.name in done and (done[part.name]["complete"] or not redo_incomplete):
+      if only:  # a part the user named: say why nothing ran
+        state = (
+          "done" if done[part.name]["complete"] else "incomplete (--redo-incomplete reruns it)"
+        )
+        log(f"skipped {part.name}: already {state}")
       continue
     left = None if time_limit is None else time_limit - (time.perf_counter() - start)
     if left is not None and left < protocol.get("min_part_s", 60):

@@ -84,6 +84,17 @@ def test_devices_option():
     cli._devices("two")
 
 
+def test_more_devices_than_visible_fail_before_the_run_line(tmp_path, capsys):
+  """This process sees one CPU device: devices=2 is refused before anything is printed or
+  written."""
+  run = tmp_path / "run"
+  argv = ["--env", "tests.probe_env:Probe", "--obs", "sensor", "--devices", "2", "--run", str(run)]
+  assert cli.main(argv) == 1
+  out, err = capsys.readouterr()
+  assert "devices=2 but only 1 cpu device(s) are visible" in err and "run " not in out
+  assert not run.exists()
+
+
 def test_distributed_reads_the_environment(monkeypatch):
   calls = []
   monkeypatch.setattr(jax.distributed, "initialize", lambda **kw: calls.append(kw))

@@ -219,6 +219,7 @@ def test_small_table_end_to_end(tmp_path):
   logs.clear()
   table.run_table(table.SMALL_PROTOCOL, out, runs, only=["sac-sensor"], log=logs.append)
   assert not any(line.startswith("part ") for line in logs)
+  assert "skipped sac-sensor.s0-1: already done" in logs
   # A part done under other settings (a protocol changed since) is refused, named with the
   # key, before anything runs or is written; the part's file is left as it was.
   path = out / "parts/sac-sensor.s0-1.json"

@@ -72,6 +72,7 @@ def no_compile(monkeypatch):
     (["--set", "env.no_such_key=1"], "unknown config key 'no_such_key'"),
     (["--env", "tests.probe_env:Nope"], "unknown env 'Nope'"),
     (["--resume"], "--resume needs --run"),
+    (["--steps", "2.5"], "--steps: bad value '2.5' for config key 'total_steps': expected int"),
     (["--set", "hidden_sizes=1.5"], "'hidden_sizes' must be whole numbers, got (1.5,)"),
     (["--seed", str(2**32)], "'seed' must be below 2**32 = 4294967296"),
     # NaN and inf fail the range checks of every float key.
@@ -130,6 +131,13 @@ def test_pasted_suggestions_parse():
   """The fixes that errors suggest are accepted by the parser as printed."""
   agent, _ = cli.parse_overrides(["replay_capacity=1045429", "total_steps=1_000_000"], "CarTrack")
   assert agent == {"replay_capacity": 1045429, "total_steps": 1_000_000}
+  # Integer options read numbers as --set does; an unknown env key's list omits obs (refused).
+  args = cli.build_parser().parse_args(["--steps", "2e6", "--num-envs", "1_024", "--seed", "3"])
+  assert (args.steps, args.num_envs, args.seed) == (2_000_000, 1024, 3)
+  with pytest.raises(ValueError, match="valid keys: ") as info:
+    cli.parse_overrides(["env.lane_widht=4"], "CarTrack")
+  valid = str(info.value).split("valid keys: ")[1].split(", ")
+  assert "lane_width" in valid and "obs" not in valid
 
 
 def test_help_lists_every_config_key(capsys):

@@ -87,7 +87,8 @@ def parse_overrides(pairs, env_spec: str) -> tuple[dict, dict]:
         raise ValueError("set the observation with --obs, not env.obs")
       if env_types is not None and key not in env_types:
         raise ValueError(
-          f"unknown env config key {key!r}; valid keys: {', '.join(sorted(env_types))}"
+          f"unknown env config key {key!r}; valid keys: "
+          + ", ".join(sorted(k for k in env_types if k != "obs"))
         )
       env[key] = parse_value(f"env.{key}", text, env_types[key] if env_types else None)
     else:
@@ -113,6 +114,19 @@ def _config_table() -> str:
       shown += f" ({other}: {getattr(resolved[other], name)})"
     lines.append(f"  {name:<21} {shown:<22} {f.metadata.get('doc', '')}")
   return "\n".join(lines)
+
+
+def _int_option(key: str):
+  """An argparse type for an integer option that reads like ``--set``: 2e6 and 2_000_000 too."""
+
+  def parse(text: str) -> int:
+    try:
+      return parse_value(key, text, int)
+    except ValueError as e:
+      raise argparse.ArgumentTypeError(str(e)) from None
+
+  parse.__name__ = "int"  # argparse's "invalid int value" wording for anything else
+  return parse
 
 
 def _devices(text: str):
@@ -157,11 +171,18 @@ def build_parser() -> argparse.ArgumentParser:
   parser.add_argument(
     "--env", default=None, help="env name in the envs registry (default: CarTrack)"
   )
-  parser.add_argument("--seed", type=int, default=None, help="random seed (default: 0)")
   parser.add_argument(
-    "--steps", type=int, default=None, help="budget: total env transitions (config total_steps)"
+    "--seed", type=_int_option("seed"), default=None, help="random seed (default: 0)"
   )
-  parser.add_argument("--num-envs", type=int, default=None, help="parallel envs (config num_envs)")
+  parser.add_argument(
+    "--steps",
+    type=_int_option("total_steps"),
+    default=None,
+    help="budget: total env transitions (config total_steps)",
+  )
+  parser.add_argument(
+    "--num-envs", type=_int_option("num_envs"), default=None, help="parallel envs (config num_envs)"
+  )
   parser.add_argument(
     "--devices",
     type=_devices,
@@ -308,6 +329,13 @@ def main(argv=None) -> int:
     parser.error(f"env: {e}")
   import jax
 
+  from rsdrl.train import make_mesh
+
+  try:
+    make_mesh(config.devices)  # the devices against those visible, before the run line
+  except ValueError as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 1
   devices = config.devices or jax.device_count()
   print(
     f"run {run_dir}: {config.algo} / {config.obs} on {config.env}, {config.total_steps:,} steps, "
