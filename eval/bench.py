@@ -680,7 +680,9 @@ def parse_args(argv=None):
     "--tta-set", nargs="*", default=None, metavar="KEY=VALUE", help="time to agent: --set keys"
   )
   p.add_argument(
-    "--out", default=None, help="JSON path (default docs/results/bench_<backend>.json)"
+    "--out",
+    default=None,
+    help="JSON path, or a folder for its bench_<backend>.json (default docs/results/)",
   )
   args = p.parse_args(argv)
   gpu = jax.default_backend() != "cpu"
@@ -775,9 +777,10 @@ def parse_args(argv=None):
       time_to_agent_config(args)
     except ValueError as e:
       p.error(f"--tta-set: {e}")
-  args.out = args.out or str(provenance.RESULTS / f"bench_{jax.default_backend()}.json")
-  if not args.out.endswith(".json"):
-    p.error(f"--out {args.out}: expected a .json file path")
+  name = f"bench_{jax.default_backend()}.json"
+  args.out = args.out or str(provenance.RESULTS / name)
+  if not args.out.endswith(".json"):  # a folder, as bench_env takes: its bench_<backend>.json
+    args.out = os.path.join(args.out, name)
   if problem := provenance.output_problem(args.out):
     p.error(f"--out {args.out}: {problem}")
   return args

@@ -294,13 +294,23 @@ def test_bench_plan_runs_pending_parts_once(tmp_path, monkeypatch, capsys):
     (["--batch", "8", "0"], "--batch must be at least 1, got [8, 0]"),
     (["--repeats", "0"], "--repeats must be at least 1"),
     (["--sections", "time_to_agent", "--tta-set", "foo=1"], "--tta-set: unknown config key 'foo'"),
-    (["--out", "bench.txt"], "--out bench.txt: expected a .json file path"),
+    (["--out", "tests/conftest.py/x"], "conftest.py is a file, not a folder"),
   ],
 )
 def test_bench_arguments_refused_before_any_section(argv, message, capsys):
   with pytest.raises(SystemExit):
     bench.parse_args(["--tiny", *argv])
   assert message in capsys.readouterr().err
+
+
+def test_bench_out_may_name_a_folder(tmp_path):
+  """As bench_env's --out: a path that is no .json names the folder of bench_<backend>.json."""
+  assert bench.parse_args(["--tiny", "--out", str(tmp_path / "r")]).out == str(
+    tmp_path / "r" / "bench_cpu.json"
+  )
+  assert bench.parse_args(["--tiny", "--out", str(tmp_path / "b.json")]).out == str(
+    tmp_path / "b.json"
+  )
 
 
 def test_bench_failure_keeps_the_previous_json(tmp_path, monkeypatch):
