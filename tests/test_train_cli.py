@@ -347,11 +347,45 @@ def test_sigterm_mid_epoch_saves_and_resume_is_exact(tmp_path, probe, monkeypatc
   assert result["perf"]["stopped_by"] == "SIGTERM"
   assert result["env_steps"] == 8 * 5 * 10 and checkpoint.steps(tmp_path / "run") == [400]
   assert signal.getsignal(signal.SIGTERM) == handler_before
+  assert signal.set_wakeup_fd(-1) == -1  # the watchdog's wakeup fd is gone with the run
   assert [r["env_steps"] for r in read_jsonl(tmp_path / "run")] == [160, 320]
   monkeypatch.undo()
   resumed = rsdrl.loop.run(config, probe("sensor"), tmp_path / "run", resume=True, log=print)
   assert resumed["env_steps"] == config.total_steps
   assert without_perf(read_jsonl(tmp_path / "run")) == without_perf(read_jsonl(tmp_path / "whole"))
+
+
+# The main thread stuck in C, as in XLA's compile: it blocks the signals, so that they reach
+# another thread and no Python handler runs while it sleeps.
+STUCK = """
+import signal, time
+from rsdrl.loop import StopFlag
+with StopFlag():
+  signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+  print("ready", flush=True)
+  time.sleep(60)
+"""
+
+
+def test_a_second_signal_stops_at_once_while_the_main_thread_is_in_c():
+  """The first SIGTERM only asks for a stop after the chunk; the second ends the process at
+  once (the watchdog), even though the main thread runs no Python code meanwhile."""
+  proc = subprocess.Popen(
+    [sys.executable, "-c", STUCK], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE
+  )
+  try:
+    while proc.stdout.readline() not in (b"ready\n", b""):  # after mjx's import lines
+      pass
+    proc.send_signal(signal.SIGTERM)
+    with pytest.raises(subprocess.TimeoutExpired):
+      proc.wait(timeout=1)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=10) == 128 + signal.SIGTERM
+  finally:
+    proc.kill()
+  err = proc.stderr.read().decode()
+  assert "SIGTERM: stopping after the current chunk" in err
+  assert "SIGTERM again: stopped at once, nothing saved" in err
 
 
 def test_resume_after_kill_truncates_the_log_and_survives_a_corrupt_step(tmp_path, probe, capsys):
