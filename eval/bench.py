@@ -51,6 +51,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import envs  # first: its quiet mjx import (envs/brax_compat.py)
 from eval import provenance
 from rsdrl import agent_lib, agents, presets, replay
 from rsdrl.config import Config
@@ -277,7 +278,6 @@ def bench_memory(args, obs: str) -> dict:
 
 
 def bench_loop(args, algo: str, obs: str, variant: str) -> dict:
-  import envs  # the env only for the loop section
   from rsdrl import train
 
   tiny = args.tiny
@@ -380,7 +380,6 @@ def _side_by_side_settings(args) -> dict:
 def _ours(config) -> tuple[dict, object]:
   """This project's trainer as ``rsdrl.loop.run`` drives it (``make_train``, then the epochs'
   chunks), without the host loop's logging and checkpoints; (record, deterministic policy)."""
-  import envs
 
   from rsdrl import train as train_lib
   from rsdrl.config import random_steps
@@ -429,8 +428,6 @@ def _ours(config) -> tuple[dict, object]:
 def _brax(settings, config) -> tuple[dict, object, object]:
   from brax.training.agents.sac import networks as sac_networks
   from brax.training.agents.sac import train as brax_sac
-
-  import envs
 
   env = envs.load(config.env, config_overrides={**dict(config.env_overrides), "obs": "sensor"})
   epochs = settings["brax_epochs"]

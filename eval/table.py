@@ -41,6 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
+import envs  # first: its quiet mjx import (envs/brax_compat.py)
 from eval import provenance
 from rsdrl import presets
 
@@ -408,7 +409,6 @@ def run_part(
 
   run, _, _ = _train_api()
   config, by_episodes = make_config(protocol, part)
-  import envs
 
   env_keys = {**dict(config.env_overrides), "obs": config.obs}
   env = envs.make(config.env, env_keys)
