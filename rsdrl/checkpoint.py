@@ -26,6 +26,7 @@ step. ``load_agent(..., which="val_best")`` reads it.
 
 from __future__ import annotations
 
+import logging
 import shutil
 from collections.abc import Callable
 from pathlib import Path
@@ -59,12 +60,25 @@ WHICH = ("final", "val_best")  # the agents load_agent reads: the newest checkpo
 _FOLDERS = {"final": "checkpoints", "val_best": "val_best"}
 
 
+def _not_the_read_only_note(record: logging.LogRecord) -> bool:
+  """absl's log filter: drops orbax's warning that a manager opened read only is read only."""
+  return not str(record.msg).startswith("Given directory is read only")
+
+
 def manager(run_dir: Path, read_only: bool = False, which: str = "final"):
   import orbax.checkpoint as ocp
 
+  absl_log = logging.getLogger("absl")
+  if _not_the_read_only_note not in absl_log.filters:
+    absl_log.addFilter(_not_the_read_only_note)
+
   keep = 2 if which == "final" else 1
+  # Read only: the options orbax would otherwise override, each with a warning.
   options = ocp.CheckpointManagerOptions(
-    max_to_keep=keep, create=not read_only, read_only=read_only
+    max_to_keep=None if read_only else keep,
+    save_interval_steps=0 if read_only else 1,
+    create=not read_only,
+    read_only=read_only,
   )
   return ocp.CheckpointManager((Path(run_dir) / _FOLDERS[which]).absolute(), options=options)
 

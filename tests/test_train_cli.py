@@ -163,7 +163,7 @@ def without_perf(records):
   return [{k: v for k, v in r.items() if not k.startswith("perf/")} for r in records]
 
 
-def test_short_run_outputs_resume_and_refusals(tmp_path, capsys):
+def test_short_run_outputs_resume_and_refusals(tmp_path, capsys, caplog):
   run = tmp_path / "run"
   val = ["--set", "val_every=2", "--set", "val_envs=4"]
   assert cli.main(PROBE + SMALL + val + ["--steps", "640", "--run", str(run)]) == 0
@@ -229,8 +229,10 @@ def test_short_run_outputs_resume_and_refusals(tmp_path, capsys):
   # The validation-best agent loads like the final one (what `python -m eval --agent val_best`
   # and the Table I parts score), from the validation at its recorded step or the final one.
   probe_env = envs.make("tests.probe_env:Probe", {"obs": "sensor"}, wrap=False)
+  caplog.clear()
   _, best, _ = checkpoint.load_agent(run, probe_env, 0, which="val_best")
   _, final, _ = checkpoint.load_agent(run, probe_env, 0)
+  assert not [r.getMessage() for r in caplog.records if r.levelno >= 30]  # no orbax warnings
   meta, _ = checkpoint.read_val_best(run)
   same = all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(best), jax.tree.leaves(final)))
   assert same == (meta["chosen_at_env_steps"][0] in (None, 960))
