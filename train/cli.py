@@ -125,7 +125,6 @@ def _int_option(key: str):
     except ValueError as e:
       raise argparse.ArgumentTypeError(str(e)) from None
 
-  parse.__name__ = "int"  # argparse's "invalid int value" wording for anything else
   return parse
 
 
