@@ -294,7 +294,7 @@ def test_bench_plan_runs_pending_parts_once(tmp_path, monkeypatch, capsys):
     (["--batch", "8", "0"], "--batch must be at least 1, got [8, 0]"),
     (["--repeats", "0"], "--repeats must be at least 1"),
     (["--sections", "time_to_agent", "--tta-set", "foo=1"], "--tta-set: unknown config key 'foo'"),
-    (["--out", "tests/conftest.py/x"], "conftest.py is a file, not a folder"),
+    (["--out", os.path.join(__file__, "x")], "test_bench.py is a file, not a folder"),
   ],
 )
 def test_bench_arguments_refused_before_any_section(argv, message, capsys):
