@@ -15,7 +15,7 @@ Sections (each row names its settings; the JSON also holds the machine and every
   ``jax.profiler`` trace of N more updates (``eval.profile``: kernels, busy time, gaps). Each
   row carries XLA's ``cost_analysis()`` of that same executable (flops, bytes accessed) and
   the floor they give at the device's bf16 matrix rate and memory bandwidth (``PEAKS``).
-* ``loop``: ``rsdrl.train.make_train`` on CarTrack, ``--loop-epochs`` epochs after the first
+* ``loop``: ``rsdrl.trainer.make_train`` on CarTrack, ``--loop-epochs`` epochs after the first
   (compile) epoch; env steps/s and gradient steps/s.
 * ``memory``: a ``--memory-capacity`` transition buffer allocated on the device (measured from
   ``memory_stats``, else summed array bytes) against ``replay.estimate_bytes``, and the
@@ -278,7 +278,7 @@ def bench_memory(args, obs: str) -> dict:
 
 
 def bench_loop(args, algo: str, obs: str, variant: str) -> dict:
-  from rsdrl import train
+  from rsdrl import trainer as train
 
   tiny = args.tiny
   kw = dict(
@@ -381,7 +381,7 @@ def _ours(config) -> tuple[dict, object]:
   """This project's trainer as ``rsdrl.loop.run`` drives it (``make_train``, then the epochs'
   chunks), without the host loop's logging and checkpoints; (record, deterministic policy)."""
 
-  from rsdrl import train as train_lib
+  from rsdrl import trainer as train_lib
   from rsdrl.config import random_steps
 
   config = presets.resolve(config)
@@ -408,7 +408,7 @@ def _ours(config) -> tuple[dict, object]:
     return trainer.agent.act(agent_state, obs, jax.random.PRNGKey(0), deterministic=True)
 
   record = {
-    "trainer": "rsdrl.train.make_train + run_epoch (SAC)",
+    "trainer": "rsdrl.trainer.make_train + run_epoch (SAC)",
     "wall_s": wall,
     "train_s": sum(epoch_s),
     "first_epoch_s": epoch_s[0],

@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import envs
 from eval import provenance
 from eval.bench import machine_info
-from rsdrl import train
+from rsdrl import trainer as train
 
 
 def _time(fn, *args, repeats: int = 3) -> float:
@@ -82,7 +82,7 @@ def bench_case(case: str, batch: int, steps: int, size: int, profile: int = 0) -
   env = envs.make(name, {"obs": obs, "image_height": size, "image_width": size, **extra})
   bare = env.unwrapped
   # On a CPU, batches above jaxlib's parallel Cholesky split run in chunks, as the trainer does
-  # (rsdrl.train.cpu_step_chunk: unchunked they can deadlock a 2-core machine).
+  # (rsdrl.trainer.cpu_step_chunk: unchunked they can deadlock a 2-core machine).
   chunk = train.cpu_step_chunk(bare.nv, batch, 1) if jax.default_backend() == "cpu" else None
   vmap = lambda fn: train.batched(fn, chunk)  # noqa: E731
   state = jax.jit(vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), batch))

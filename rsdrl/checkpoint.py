@@ -10,7 +10,7 @@ A checkpoint (``RUN/checkpoints/<env_steps>/``) holds up to four orbax items:
   had never stopped. Without it a resume starts a fresh env batch and refills
   ``learning_starts`` random transitions before learning again.
 
-Sharded state (``rsdrl.train``'s data mesh) is saved as global arrays, each shard written once
+Sharded state (``rsdrl.trainer``'s data mesh) is saved as global arrays, each shard written once
 (by the process that owns it; replicated leaves by one device), and every process calls
 ``save`` / ``restore`` together. A restore reads onto the shardings of the fresh state it is
 given, so the device count may change between save and resume.

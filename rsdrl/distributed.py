@@ -8,7 +8,7 @@ describes a multi-process job, in one of two usual ways:
 * a SLURM step of several tasks (``SLURM_NTASKS > 1``), which JAX reads itself.
 
 Otherwise nothing happens (one process). Afterwards ``jax.devices()`` lists the devices of every
-process, and ``rsdrl.train.make_mesh`` puts them all in the ``data`` mesh. It must run before
+process, and ``rsdrl.trainer.make_mesh`` puts them all in the ``data`` mesh. It must run before
 anything touches a jax backend (``jax.devices()``, ``jax.default_backend()``, any computation).
 """
 

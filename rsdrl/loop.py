@@ -30,7 +30,7 @@ import numpy as np
 from rsdrl import checkpoint, presets
 from rsdrl.checkpoint import RunError
 from rsdrl.config import Config
-from rsdrl.train import epoch_metrics, make_mesh, make_train
+from rsdrl.trainer import epoch_metrics, make_mesh, make_train
 
 
 class StopFlag:

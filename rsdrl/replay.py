@@ -14,7 +14,7 @@ auto-resets, so after a done row the next row holds the *next* episode's first o
 Rows are written at ``insert_pos`` with ``dynamic_update_slice`` (no shifting) and wrap around.
 ``init``/``insert``/``sample`` are pure and jittable; the state is a pytree (donate it).
 
-Data parallel (``rsdrl.train``): the env axis (axis 1) is split over the ``data`` mesh axis, so
+Data parallel (``rsdrl.trainer``): the env axis (axis 1) is split over the ``data`` mesh axis, so
 each device holds the rows of its own env columns. ``sample(..., shards=S)`` draws
 ``batch_size / S`` transitions from each of ``S`` equal blocks of env columns (block ``s`` is
 batch slice ``s``): with one block per device, every gather is local and nothing is copied

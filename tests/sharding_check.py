@@ -43,7 +43,7 @@ import numpy as np  # noqa: E402
 
 from rsdrl import checkpoint, loop, presets  # noqa: E402
 from rsdrl.config import Config  # noqa: E402
-from rsdrl.train import epoch_metrics, make_mesh, make_train  # noqa: E402
+from rsdrl.trainer import epoch_metrics, make_mesh, make_train  # noqa: E402
 from tests import probe_env  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -140,7 +140,7 @@ def test_learns_probe_with_fusion(tiny_config, probe, optimum):
   assert ret >= optimum - 0.15 * abs(optimum)
 
 
-# ---- the CPU env step in chunks (jaxlib's batched-Cholesky deadlock; rsdrl/train.py) ----------
+# ---- the CPU env step in chunks (jaxlib's batched-Cholesky deadlock; rsdrl/trainer.py) ----------
 def test_cpu_step_chunk_keeps_cholesky_inline():
   # The car: nv = 12, a 12x12 Cholesky costs 12**3 // 3 = 576 FLOP in jaxlib's heuristic, which
   # goes parallel (and can deadlock a 2-thread pool) from 200,000 FLOP: 347 matrices at most.

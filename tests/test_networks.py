@@ -10,7 +10,7 @@ import pytest
 
 from rsdrl import networks
 from rsdrl.config import Config
-from rsdrl.train import jit_once
+from rsdrl.trainer import jit_once
 
 B, H, W, S = 3, 8, 8, 16
 

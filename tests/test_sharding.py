@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from rsdrl import checkpoint, distributed
-from rsdrl.train import make_train
+from rsdrl.trainer import make_train
 from tests import probe_env
 from train import cli
 

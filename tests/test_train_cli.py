@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import rsdrl.loop
-import rsdrl.train
+import rsdrl.trainer
 from rsdrl import checkpoint, sac
 from rsdrl.checkpoint import RunError
 from rsdrl.config import Config

@@ -328,7 +328,7 @@ def main(argv=None) -> int:
     parser.error(f"env: {e}")
   import jax
 
-  from rsdrl.train import make_mesh
+  from rsdrl.trainer import make_mesh
 
   try:
     make_mesh(config.devices)  # the devices against those visible, before the run line
