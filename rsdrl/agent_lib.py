@@ -7,7 +7,7 @@ Each algorithm module keeps only its losses and ``init`` / ``act`` / ``update``.
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import chex
 import jax
@@ -15,9 +15,8 @@ import jax.numpy as jnp
 import optax
 
 from rsdrl import networks as nets_lib
+from rsdrl.config import COMPUTE_DTYPES
 from rsdrl.replay import Batch
-
-COMPUTE_DTYPES = ("float32", "bfloat16")
 
 
 class LearnerOptions(NamedTuple):
@@ -104,55 +103,9 @@ def weighted_mean(values: jax.Array, weight: jax.Array) -> jax.Array:
   return (values * weight).sum() / jnp.maximum(weight.sum(), 1.0)
 
 
-def param_count(tree: Any) -> int:
-  return sum(int(x.size) for x in jax.tree.leaves(tree))
-
-
-class _WithOptions:
-  """A config with learner options layered on top, for configs that lack those keys."""
-
-  def __init__(self, base, options: dict):
-    object.__setattr__(self, "_base", base)
-    object.__setattr__(self, "_options", tuple(sorted(options.items())))
-
-  def __getattr__(self, name):
-    for k, v in object.__getattribute__(self, "_options"):
-      if k == name:
-        return v
-    return getattr(object.__getattribute__(self, "_base"), name)
-
-  def replace(self, **kw):
-    opts = dict(self._options)
-    base_kw = {k: v for k, v in kw.items() if k not in LearnerOptions._fields}
-    opts.update({k: v for k, v in kw.items() if k in LearnerOptions._fields})
-    return with_options(self._base.replace(**base_kw), **opts)
-
-  def to_dict(self) -> dict:
-    return {**self._base.to_dict(), **dict(self._options)}
-
-  def __eq__(self, other):
-    return (
-      isinstance(other, _WithOptions)
-      and self._base == other._base
-      and self._options == other._options
-    )
-
-  def __hash__(self):
-    return hash((self._base, self._options))
-
-  def __repr__(self):
-    return f"with_options({self._base!r}, {dict(self._options)})"
-
-
 def with_options(config, **options):
-  """``config`` with the learner options ``options`` (keys of ``LearnerOptions``): through
-  ``config.replace`` where the config has those keys, else by a thin layer over it."""
+  """``config.replace(**options)`` for learner options (keys of ``LearnerOptions``) only."""
   unknown = set(options) - set(LearnerOptions._fields)
   if unknown:
     raise ValueError(f"unknown learner options {sorted(unknown)}; valid: {LearnerOptions._fields}")
-  fields = getattr(type(config), "__dataclass_fields__", {})
-  if all(k in fields for k in options):
-    return config.replace(**options)
-  if isinstance(config, _WithOptions):
-    return config.replace(**options)
-  return _WithOptions(config, options)
+  return config.replace(**options)

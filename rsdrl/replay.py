@@ -202,14 +202,3 @@ def sample(state: ReplayState, key: jax.Array, batch_size: int, shards: int = 1)
     next_obs=jax.tree.map(at_next, d.obs),
     weight=1.0 - at(d.truncated),
   )
-
-
-def mark_newest_truncated(state: ReplayState) -> ReplayState:
-  """After restoring a saved buffer the env restarts, so the newest row's successor would be a
-  fresh episode's first obs: mask that row like a time-limit truncation."""
-  cap = state.data.reward.shape[0]
-  newest = (state.insert_pos - 1) % cap
-  truncated = state.data.truncated.at[newest].set(
-    jnp.where(state.count > 0, 1.0, state.data.truncated[newest])
-  )
-  return state.replace(data=state.data._replace(truncated=truncated))

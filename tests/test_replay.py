@@ -68,11 +68,6 @@ def test_termination_discount_zero_and_truncation_masked():
   np.testing.assert_array_equal(batch.next_obs["sensor"][:, 0], 100 * (t + 1) + env)
 
 
-def test_mark_newest_truncated():
-  state = replay.mark_newest_truncated(fill(6, 4))
-  np.testing.assert_array_equal(state.data.truncated[:, 0], [0, 1, 0, 0])  # row 1 holds step 5
-
-
 def test_estimate_bytes_and_refusal():
   spec = {
     "image": jax.ShapeDtypeStruct((64, 64, 4), jnp.uint8),
