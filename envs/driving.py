@@ -578,6 +578,16 @@ class CarTrack(Env):
       "proj": proj,
     }
 
+  def position(self, state: State) -> jax.Array:
+    """The car's (x, y) on the ground [m] (one env's state)."""
+    return state.pipeline_state.qpos[0:2]
+
+  def lateral_offset(self, state: State) -> jax.Array:
+    """The car's signed offset from its lane centre [m] (one env's state), whatever the sensor
+    variant observes."""
+    info = state.info
+    return track_lib.project(info["track"], self.position(state), info["track_index"]).lateral
+
   def _collides(self, position, yaw, obstacles):
     if self.config.num_obstacles == 0:
       return jnp.bool_(False)

@@ -27,6 +27,7 @@ import numpy as np
 import envs
 from envs import track as track_lib
 from eval import provenance
+from rsdrl import rollout as rollout_lib
 
 ROUTE_SEED = 2023
 NUM_ROUTES = 25
@@ -46,14 +47,6 @@ def route_keys(num_routes: int = NUM_ROUTES):
   return jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(ROUTE_SEED), i))(
     jnp.arange(num_routes)
   )
-
-
-def _lateral_offset(state) -> jax.Array:
-  """Signed offset of one env's car from its lane centre [m], whatever the sensor variant."""
-  info = state.info
-  return track_lib.project(
-    info["track"], state.pipeline_state.qpos[0:2], info["track_index"]
-  ).lateral
 
 
 def check_routes(env) -> None:
@@ -96,31 +89,26 @@ def make_rollout(
   keys = route_keys(num_routes)
   layouts = jnp.arange(num_routes) % env.config.num_eval_layouts
 
+  lateral_of, position_of = jax.vmap(env.lateral_offset), jax.vmap(env.position)
+
+  def accumulate(acc, nxt, live):
+    err, alive = jnp.abs(lateral_of(nxt)), live > 0
+    return {
+      "steps": acc["steps"] + live,
+      "abs_sum": acc["abs_sum"] + live * err,
+      "abs_sq_sum": acc["abs_sq_sum"] + live * err**2,
+      "abs_min": jnp.where(alive, jnp.minimum(acc["abs_min"], err), acc["abs_min"]),
+      "abs_max": jnp.where(alive, jnp.maximum(acc["abs_max"], err), acc["abs_max"]),
+      "episode_return": acc["episode_return"] + live * nxt.reward,
+      "progress": jnp.where(alive, nxt.info["progress"], acc["progress"]),
+    }
+
+  def record(nxt, live):
+    return lateral_of(nxt), position_of(nxt), nxt.reward, live
+
   @jax.jit
   def rollout(*policy_args):
     state = jax.vmap(env.reset_to)(keys, layouts)
-
-    def body(carry, _):
-      state, alive, acc = carry
-      action = policy(state.obs, *policy_args)
-      nxt = jax.vmap(env.step)(state, action)
-      lateral = jax.vmap(_lateral_offset)(nxt)
-      err = jnp.abs(lateral)
-      live = alive.astype(jnp.float32)
-      acc = {
-        "steps": acc["steps"] + live,
-        "abs_sum": acc["abs_sum"] + live * err,
-        "abs_sq_sum": acc["abs_sq_sum"] + live * err**2,
-        "abs_min": jnp.where(alive, jnp.minimum(acc["abs_min"], err), acc["abs_min"]),
-        "abs_max": jnp.where(alive, jnp.maximum(acc["abs_max"], err), acc["abs_max"]),
-        "episode_return": acc["episode_return"] + live * nxt.reward,
-        "progress": jnp.where(alive, nxt.info["progress"], acc["progress"]),
-        "sums": jax.tree.map(lambda s, m: s + live * m, acc["sums"], nxt.metrics),
-      }
-      step_trace = (lateral, nxt.pipeline_state.qpos[:, 0:2], nxt.reward, live) if trace else None
-      alive = alive & (nxt.done == 0)
-      return (nxt, alive, acc), step_trace
-
     zeros = jnp.zeros(num_routes)
     acc = {
       "steps": zeros,
@@ -130,12 +118,17 @@ def make_rollout(
       "abs_max": zeros,
       "episode_return": zeros,
       "progress": zeros,
-      "sums": jax.tree.map(jnp.zeros_like, state.metrics),
     }
-    (_, alive, acc), steps = jax.lax.scan(
-      body, (state, jnp.ones(num_routes, bool), acc), None, length=max_steps
+    result = rollout_lib.rollout(
+      jax.vmap(env.step),
+      lambda obs: policy(obs, *policy_args),
+      state,
+      max_steps,
+      accumulate,
+      acc,
+      record if trace else None,
     )
-    sums = acc["sums"]
+    alive, acc, steps, sums = result.alive, result.acc, result.trace, result.sums
     out = {
       "rmse": jnp.sqrt(acc["abs_sq_sum"] / jnp.maximum(acc["steps"], 1)),
       "abs_sum": acc["abs_sum"],

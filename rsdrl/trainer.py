@@ -44,6 +44,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from rsdrl import agents, presets, replay
+from rsdrl import rollout as rollout_lib
 from rsdrl.config import Config, random_steps
 
 
@@ -452,24 +453,11 @@ def make_train(
       if m % num_devices == 0:  # the episodes split over the devices like the training envs
         env_state = jax.lax.with_sharding_constraint(env_state, by_batch)
 
-      def body(carry, _):
-        env_state, active, sums = carry
-        action = agent.act(agent_state, env_state.obs, k_act, deterministic=True)
-        env_state = eval_step(env_state, action)
-        sums = {k: sums[k] + env_state.metrics[k] * active for k in sums}
-        return (env_state, active * (1.0 - env_state.done), sums), None
+      def policy(obs):
+        return agent.act(agent_state, obs, k_act, deterministic=True)
 
-      zeros = {k: jnp.zeros(m) for k in env_state.metrics}
-      (_, active, sums), _ = jax.lax.scan(
-        body, (env_state, jnp.ones(m), zeros), None, length=config.eval_steps
-      )
-      finished = 1.0 - active
-      count = finished.sum()
-      out = {
-        f"{prefix}/{k}": (v * finished).sum() / jnp.maximum(count, 1.0) for k, v in sums.items()
-      }
-      out[f"{prefix}/episodes"] = count
-      return out
+      result = rollout_lib.rollout(eval_step, policy, env_state, config.eval_steps)
+      return rollout_lib.first_episode_means(result, prefix)
 
     def evaluate(state: TrainState, key):
       n_seeds = sizes.num_seeds

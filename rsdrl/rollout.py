@@ -1,0 +1,68 @@
+"""One rollout of a policy over a batch of envs: the trainer's evaluations and validations and
+the held-out route sweep (``eval.evaluate``) all drive through it."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+
+class Rollout(NamedTuple):
+  state: Any  # the batch's env state after the last step
+  alive: jax.Array  # (B,) bool: still in its first episode after the last step
+  sums: dict  # (B,) per metric: the sum of ``state.metrics`` over the env's counted steps
+  acc: Any  # the caller's accumulators (``accumulate``), or None
+  trace: Any  # the outputs of ``record`` stacked over steps (leading (T,) axis), or None
+
+
+def rollout(
+  step: Callable,
+  policy: Callable,
+  state,
+  length: int,
+  accumulate: Callable | None = None,
+  acc: Any = None,
+  record: Callable | None = None,
+) -> Rollout:
+  """Drives ``policy(obs) -> actions`` from the batch ``state`` for ``length`` steps of the
+  batched ``step(state, actions) -> state``. An env's counted steps run from the start up to and
+  including the step that ends its first episode; later steps are masked out.
+
+  ``accumulate(acc, next_state, live) -> acc`` and ``record(next_state, live) -> pytree`` see
+  every step, ``live`` (B,) float32 being 1 on counted steps and 0 after.
+  """
+
+  def body(carry, _):
+    state, alive, sums, acc = carry
+    nxt = step(state, policy(state.obs))
+    live = alive.astype(jnp.float32)
+    sums = {k: sums[k] + nxt.metrics[k] * live for k in sums}
+    if accumulate is not None:
+      acc = accumulate(acc, nxt, live)
+    out = None if record is None else record(nxt, live)
+    return (nxt, alive & (nxt.done == 0), sums, acc), out
+
+  batch = state.done.shape[0]
+  zeros = {k: jnp.zeros(batch) for k in state.metrics}
+  (state, alive, sums, acc), trace = jax.lax.scan(
+    body, (state, jnp.ones(batch, bool), zeros, acc), None, length=length
+  )
+  return Rollout(state, alive, sums, acc, trace)
+
+
+def first_episode_means(result: Rollout, prefix: str) -> dict:
+  """``<prefix>/<metric>``: the mean over the envs whose first episode ended of its metric sums,
+  and ``<prefix>/episodes``: how many ended."""
+  finished = 1.0 - result.alive.astype(jnp.float32)
+  count = finished.sum()
+  out = {
+    f"{prefix}/{k}": (v * finished).sum() / jnp.maximum(count, 1.0) for k, v in result.sums.items()
+  }
+  out[f"{prefix}/episodes"] = count
+  return out
+
+
+__all__ = ["Rollout", "first_episode_means", "rollout"]
