@@ -28,12 +28,14 @@ EXTRAS ?= $(if $(HAS_GPU),cuda)
 help:  ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | sed 's/:.*## /\t/' | column -t -s $$'\t'
 
+# uv resolves and installs in seconds where pip takes minutes; pip is the fallback.
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[dev$(if $(EXTRAS),$(comma)$(EXTRAS))]'
+	$(PY) -m pip install -q uv && VIRTUAL_ENV=$(abspath $(VENV)) $(VENV)/bin/uv pip install -q -e '$(SPEC)' \
+	  || $(PY) -m pip install -q -e '$(SPEC)'
 	touch $(STAMP)
 comma := ,
+SPEC = .[dev$(if $(EXTRAS),$(comma)$(EXTRAS))]
 
 install: $(STAMP)  ## create .venv and install the project (EXTRAS=cuda for a GPU)
 
