@@ -383,7 +383,7 @@ class CarTrack(Env):
   @property
   def nv(self) -> int:
     """Degrees of freedom: the size of the matrices MJX factors every step (mass matrix, Newton
-    Hessian, implicit integrator); `rsdrl.trainer.cpu_step_chunk` sizes CPU batches by it."""
+    Hessian, implicit integrator); `rsdrl.cpu.cpu_step_chunk` sizes CPU batches by it."""
     return self._mj_model.nv
 
   @property

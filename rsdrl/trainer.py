@@ -45,6 +45,8 @@ from jax.sharding import PartitionSpec as P
 
 from rsdrl import agents, presets, replay
 from rsdrl import rollout as rollout_lib
+from rsdrl.cpu import batched, cpu_step_chunk, jit_once
+from rsdrl.sharding import DATA, check_divisible, make_mesh, state_shardings
 from rsdrl.config import Config, random_steps
 
 
@@ -89,43 +91,6 @@ class Sizes(NamedTuple):
 VAL_KEY = 2_000_003
 
 
-# Compile options of programs that run once per run (the trainer's init: every network's
-# initialisation with its threefry draws, the envs' reset, the buffer's allocation). On the CPU,
-# LLVM's optimisations take most of a network init's compile time and buy nothing for a program
-# that runs once (`RSDRL_COMPILE_LOG` in tests/conftest.py logs compile times). The values agree
-# up to float rounding (about 2% of the params differ, by up to 4 ulp; tests/test_networks.py),
-# so a CPU run's initial params differ in their last bits from those of the code before this
-# option. Other backends compile them as usual.
-RUN_ONCE_OPTIONS = {"xla_backend_optimization_level": 0}
-
-
-class jit_once:
-  """``jax.jit(fn, **jit_kwargs)`` for a function called once or a few times per process: on the
-  CPU backend each new signature of uncommitted array arguments is lowered and compiled with
-  ``RUN_ONCE_OPTIONS`` (jax's persistent compilation cache applies as usual). Every other call
-  (another backend, keyword arguments, committed arrays, which ``jax.jit`` would reshard, or
-  tracers) goes to the plain ``jax.jit``. No static arguments."""
-
-  def __init__(self, fn: Callable, **jit_kwargs):
-    if {"static_argnums", "static_argnames"} & set(jit_kwargs):
-      raise ValueError("jit_once takes no static arguments: close over them instead")
-    self.jitted = jax.jit(fn, **jit_kwargs)
-    self._compiled: dict = {}
-
-  def __call__(self, *args, **kwargs):
-    leaves, treedef = jax.tree.flatten(args)
-    if (
-      kwargs
-      or jax.default_backend() != "cpu"
-      or any(isinstance(x, jax.core.Tracer) or getattr(x, "committed", False) for x in leaves)
-    ):
-      return self.jitted(*args, **kwargs)
-    signature = (treedef, tuple((jnp.shape(x), jnp.result_type(x)) for x in leaves))
-    if signature not in self._compiled:
-      self._compiled[signature] = self.jitted.lower(*args).compile(RUN_ONCE_OPTIONS)
-    return self._compiled[signature](*args)
-
-
 class Trainer(NamedTuple):
   init: Callable  # key -> TrainState; jitted (jit_once)
   chunk: Callable  # TrainState -> (TrainState, sums); jitted, donates its argument
@@ -144,73 +109,12 @@ def _nbytes(tree) -> int:
   return sum(math.prod(x.shape) * jnp.dtype(x.dtype).itemsize for x in jax.tree.leaves(tree))
 
 
-DATA = "data"  # the mesh axis the envs and the replay buffer are split over
-
-
-def make_mesh(devices: int | None = None) -> Mesh:
-  """A 1-D ``data`` mesh over the first ``devices`` of ``jax.devices()`` (None: all of them, on
-  every host). Several processes (``rsdrl.distributed``) need every device in the mesh."""
-  available = jax.devices()
-  if devices is not None and devices > len(available):
-    raise ValueError(
-      f"devices={devices} but only {len(available)} {jax.default_backend()} device(s) are visible"
-    )
-  if devices is not None and jax.process_count() > 1 and devices != len(available):
-    raise ValueError(
-      f"devices={devices}: a run over {jax.process_count()} processes uses all "
-      f"{len(available)} devices (leave devices unset)"
-    )
-  return Mesh(np.array(available[: devices or len(available)]), (DATA,))
-
-
-def state_shardings(mesh: Mesh, state) -> TrainState:
-  """Where each leaf of a ``TrainState`` (or its shape) lives: env axes split over ``data``
-  (env state and tallies ``(num_seeds, num_envs, ...)``, buffer rows ``(num_seeds, capacity,
-  num_envs, ...)``), everything else (agent, keys, counters) replicated."""
-  replicated = NamedSharding(mesh, P())
-  by_env = NamedSharding(mesh, P(None, DATA))
-  by_env_column = NamedSharding(mesh, P(None, None, DATA))
-  s = state.seeds
-  like = lambda tree, sharding: jax.tree.map(lambda _: sharding, tree)  # noqa: E731
-  seeds = SeedState(
-    agent=like(s.agent, replicated),
-    env_state=like(s.env_state, by_env),
-    buffer=replay.ReplayState(
-      data=like(s.buffer.data, by_env_column), insert_pos=replicated, count=replicated
-    ),
-    key=replicated,
-    episodes=replicated,
-    tally=like(s.tally, by_env),
-  )
-  return TrainState(seeds, replicated, replicated)
-
-
-def _check_divisible(config: Config, num_devices: int, sample_shards: int) -> None:
-  """The splits must be even; the message names the sizes and a fix (before anything compiles)."""
-  if sample_shards % num_devices:
-    raise ValueError(f"sample_shards={sample_shards} must be a multiple of {num_devices} devices")
-  split = f"the {num_devices} devices of the data mesh"
-  if sample_shards != num_devices:
-    split = f"the {sample_shards} sample shards"
-  for key, value, by in [
-    ("num_envs", config.num_envs, num_devices),
-    ("num_envs", config.num_envs, sample_shards),
-    ("batch_size", config.batch_size, sample_shards),
-  ]:
-    if value % by:
-      what = f"the {by} devices of the data mesh" if by == num_devices else split
-      raise ValueError(
-        f"{key}={value} must divide by {what} (each device holds {key} / devices): set "
-        f"--set {key}={by * max(1, round(value / by))}, or --devices to a divisor of {value}"
-      )
-
-
 def derive_sizes(
   config: Config, env, obs_spec, env_state_shape, num_devices: int = 1, sample_shards: int = 1
 ) -> Sizes:
   """Derived sizes and the memory check (per device), in Python before anything is traced."""
   n = config.num_envs
-  _check_divisible(config, num_devices, sample_shards)
+  check_divisible(config, num_devices, sample_shards)
   env_bytes = _nbytes(env_state_shape) * config.num_seeds
   # The sampled batch (obs and next obs of every transition, every seed): a lower bound of the
   # learner's memory (its activations are larger), enough to refuse a batch that cannot fit.
@@ -250,54 +154,6 @@ def derive_sizes(
     num_devices=num_devices,
     sample_shards=sample_shards,
   )
-
-
-# jaxlib's CPU LAPACK kernels (the Cholesky that MJX runs for the mass matrix, the Newton solver
-# and the implicit integrator) split a batch worth more than about 200k FLOP into tasks on XLA's
-# intra-op thread pool, and block the pool thread that runs them until those tasks finish
-# (`GetLapackBatchChunkSize` / `ParallelBatchMap` in jaxlib's lapack_kernels.cc). An MJX step
-# has two such factorizations that do not depend on each other; when both run at once on a
-# two-thread pool (a 2-core machine), each thread waits for tasks that no free thread is left to
-# run, and the process hangs for ever, idle (gdb: both `tf_XLAEigen` threads in
-# `CholeskyFactorization`, the main thread in `BlockUntilReady`). Measured on the 2-core CPU:
-# 512 envs x 1 seed and 128 x 3 hang in the first chunk, 64 x 3 ran for hours; the XLA flag
-# `--xla_cpu_multi_thread_eigen=false` does not help. Under the threshold the kernel runs
-# inline, so on a CPU the env step runs in chunks small enough for that.
-_LAPACK_PARALLEL_FLOP = 200_000
-
-
-def cpu_step_chunk(nv: int | None, num_envs: int, num_seeds: int) -> int | None:
-  """Envs per chunk of one seed's vectorised env step on a CPU, such that ``num_seeds`` x chunk
-  batched nv x nv Choleskys stay under jaxlib's parallel split (347 matrices for the car's
-  nv = 12); None when no chunking is needed (every env fits, or the env has no ``nv``)."""
-  if nv is None:
-    return None
-  limit = (_LAPACK_PARALLEL_FLOP - 1) // max(1, nv**3 // 3)
-  chunk = max(1, limit // num_seeds)
-  return None if num_envs <= chunk else chunk
-
-
-def batched(fn, chunk: int | None):
-  """``jax.vmap(fn)`` over the leading axis of every argument, or with ``chunk`` a loop
-  (``lax.map``) over chunks of ``chunk``, plus one vmap of the remainder: the same values from
-  batched kernels of at most ``chunk``. (Not ``lax.map(batch_size=)``, whose reshape fails on
-  the env state's zero-size leaves.)"""
-  vfn = jax.vmap(fn)
-  if chunk is None:
-    return vfn
-
-  def run(*args):
-    n = jax.tree.leaves(args)[0].shape[0]
-    k, rest = divmod(n, chunk)
-    head = jax.tree.map(lambda x: x[: k * chunk].reshape((k, chunk) + x.shape[1:]), args)
-    out = jax.lax.map(lambda a: vfn(*a), head)
-    out = jax.tree.map(lambda y: y.reshape((k * chunk,) + y.shape[2:]), out)
-    if rest:
-      tail = vfn(*jax.tree.map(lambda x: x[k * chunk :], args))
-      out = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), out, tail)
-    return out
-
-  return run
 
 
 def _first(tree):
