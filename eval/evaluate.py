@@ -58,6 +58,72 @@ def check_routes(env) -> None:
     )
 
 
+def _zero_accumulators(num_routes: int) -> dict:
+  zeros = jnp.zeros(num_routes)
+  return {
+    "steps": zeros,
+    "abs_sum": zeros,
+    "abs_sq_sum": zeros,
+    "abs_min": jnp.full(num_routes, jnp.inf),
+    "abs_max": zeros,
+    "episode_return": zeros,
+    "progress": zeros,
+  }
+
+
+def _accumulate(acc: dict, nxt, live, err) -> dict:
+  """One step of the routes' accumulators; ``err``: the absolute lateral error [m]."""
+  alive = live > 0
+  return {
+    "steps": acc["steps"] + live,
+    "abs_sum": acc["abs_sum"] + live * err,
+    "abs_sq_sum": acc["abs_sq_sum"] + live * err**2,
+    "abs_min": jnp.where(alive, jnp.minimum(acc["abs_min"], err), acc["abs_min"]),
+    "abs_max": jnp.where(alive, jnp.maximum(acc["abs_max"], err), acc["abs_max"]),
+    "episode_return": acc["episode_return"] + live * nxt.reward,
+    "progress": jnp.where(alive, nxt.info["progress"], acc["progress"]),
+  }
+
+
+def _route_stats(result: rollout_lib.Rollout, start) -> dict:
+  """The per-route values of ``make_rollout`` from a rollout and the routes' start state."""
+  acc, sums = result.acc, result.sums
+  return {
+    "rmse": jnp.sqrt(acc["abs_sq_sum"] / jnp.maximum(acc["steps"], 1)),
+    "abs_sum": acc["abs_sum"],
+    "abs_sq_sum": acc["abs_sq_sum"],
+    "abs_min": acc["abs_min"],
+    "abs_max": acc["abs_max"],
+    "max_offset": acc["abs_max"],
+    "steps": acc["steps"],
+    "route_completion": jnp.clip(acc["progress"] / start.info["route_length"], 0.0, 1.0),
+    "goal_reached": jnp.clip(sums["goal_reached"], 0.0, 1.0),
+    "collision": jnp.clip(sums["collision"], 0.0, 1.0),
+    "lane_departure": jnp.clip(sums["lane_departure"], 0.0, 1.0),
+    "episode_return": acc["episode_return"],
+    "timed_out": result.alive.astype(jnp.float32),
+    **{f"sum/{k}": v for k, v in sums.items()},
+  }
+
+
+def _route_traces(steps, start, trace_points: int) -> dict:
+  """Per-step traces (routes first) and each route's ideal path from its start."""
+  lateral, position, reward, live = steps  # each with a leading (T,) axis
+  fractions = jnp.linspace(0.0, 1.0, trace_points)
+
+  def ideal(track, start_arc, length):
+    return jax.vmap(lambda f: track_lib.point_at(track, start_arc + f * length)[0])(fractions)
+
+  info = start.info
+  return {
+    "lateral": lateral.T,
+    "position": jnp.swapaxes(position, 0, 1),
+    "reward": reward.T,
+    "alive": live.T,
+    "route_xy": jax.vmap(ideal)(info["track"], info["arc"], info["route_length"]),
+  }
+
+
 def make_rollout(
   env,
   policy: Callable,
@@ -92,16 +158,7 @@ def make_rollout(
   lateral_of, position_of = jax.vmap(env.lateral_offset), jax.vmap(env.position)
 
   def accumulate(acc, nxt, live):
-    err, alive = jnp.abs(lateral_of(nxt)), live > 0
-    return {
-      "steps": acc["steps"] + live,
-      "abs_sum": acc["abs_sum"] + live * err,
-      "abs_sq_sum": acc["abs_sq_sum"] + live * err**2,
-      "abs_min": jnp.where(alive, jnp.minimum(acc["abs_min"], err), acc["abs_min"]),
-      "abs_max": jnp.where(alive, jnp.maximum(acc["abs_max"], err), acc["abs_max"]),
-      "episode_return": acc["episode_return"] + live * nxt.reward,
-      "progress": jnp.where(alive, nxt.info["progress"], acc["progress"]),
-    }
+    return _accumulate(acc, nxt, live, jnp.abs(lateral_of(nxt)))
 
   def record(nxt, live):
     return lateral_of(nxt), position_of(nxt), nxt.reward, live
@@ -109,56 +166,18 @@ def make_rollout(
   @jax.jit
   def rollout(*policy_args):
     state = jax.vmap(env.reset_to)(keys, layouts)
-    zeros = jnp.zeros(num_routes)
-    acc = {
-      "steps": zeros,
-      "abs_sum": zeros,
-      "abs_sq_sum": zeros,
-      "abs_min": jnp.full(num_routes, jnp.inf),
-      "abs_max": zeros,
-      "episode_return": zeros,
-      "progress": zeros,
-    }
     result = rollout_lib.rollout(
       jax.vmap(env.step),
       lambda obs: policy(obs, *policy_args),
       state,
       max_steps,
       accumulate,
-      acc,
+      _zero_accumulators(num_routes),
       record if trace else None,
     )
-    alive, acc, steps, sums = result.alive, result.acc, result.trace, result.sums
-    out = {
-      "rmse": jnp.sqrt(acc["abs_sq_sum"] / jnp.maximum(acc["steps"], 1)),
-      "abs_sum": acc["abs_sum"],
-      "abs_sq_sum": acc["abs_sq_sum"],
-      "abs_min": acc["abs_min"],
-      "abs_max": acc["abs_max"],
-      "max_offset": acc["abs_max"],
-      "steps": acc["steps"],
-      "route_completion": jnp.clip(acc["progress"] / state.info["route_length"], 0.0, 1.0),
-      "goal_reached": jnp.clip(sums["goal_reached"], 0.0, 1.0),
-      "collision": jnp.clip(sums["collision"], 0.0, 1.0),
-      "lane_departure": jnp.clip(sums["lane_departure"], 0.0, 1.0),
-      "episode_return": acc["episode_return"],
-      "timed_out": alive.astype(jnp.float32),
-      **{f"sum/{k}": v for k, v in sums.items()},
-    }
+    out = _route_stats(result, state)
     if trace:
-      lateral, position, reward, live = steps  # each with a leading (T,) axis
-      out["lateral"] = lateral.T
-      out["position"] = jnp.swapaxes(position, 0, 1)
-      out["reward"] = reward.T
-      out["alive"] = live.T
-      fractions = jnp.linspace(0.0, 1.0, trace_points)
-
-      def ideal(track, start_arc, length):
-        return jax.vmap(lambda f: track_lib.point_at(track, start_arc + f * length)[0])(fractions)
-
-      out["route_xy"] = jax.vmap(ideal)(
-        state.info["track"], state.info["arc"], state.info["route_length"]
-      )
+      out.update(_route_traces(result.trace, state, trace_points))
     return out
 
   return rollout
