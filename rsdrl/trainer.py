@@ -160,6 +160,89 @@ def _first(tree):
   return jax.tree.map(lambda x: x[:1], tree)
 
 
+def _make_env_step(agent, step_envs, sizes: Sizes):
+  """One seed's vectorised env step (random actions before ``random_iters``), its replay insert
+  and the per-env episode tallies: ``(seed_state, iteration) -> (seed_state, (sums, count))``."""
+  n, a_size = sizes.num_envs, sizes.action_size
+
+  def env_step(s: SeedState, iteration):
+    key, k_act, k_rand = jax.random.split(s.key, 3)
+    obs = s.env_state.obs
+    policy_action = agent.act(s.agent, obs, k_act, deterministic=False)
+    random_action = jax.random.uniform(k_rand, (n, a_size), minval=-1.0, maxval=1.0)
+    action = jnp.where(iteration < sizes.random_iters, random_action, policy_action)
+    next_state = step_envs(s.env_state, action)
+    done = next_state.done
+    truncated = next_state.info["truncation"] * done
+    terminated = done * (1.0 - truncated)
+    buffer = replay.insert(s.buffer, obs, action, next_state.reward, terminated, truncated)
+    episode = {k: s.tally[k] + next_state.metrics[k] for k in s.tally}
+    sums = {k: (v * done).sum() for k, v in episode.items()}
+    tally = {k: v * (1.0 - done) for k, v in episode.items()}
+    count = done.sum()
+    s = s.replace(
+      env_state=next_state,
+      buffer=buffer,
+      key=key,
+      episodes=s.episodes + count.astype(jnp.int32),
+      tally=tally,
+    )
+    return s, (sums, count)
+
+  return env_step
+
+
+def _make_updates(agent, sizes: Sizes, by_batch):
+  """``updates_per_step`` gradient steps of one seed on batches of its replay buffer."""
+
+  def updates(s: SeedState):
+    def one(carry, _):
+      agent_state, key = carry
+      key, k_sample, k_update = jax.random.split(key, 3)
+      batch = replay.sample(s.buffer, k_sample, sizes.batch_size, sizes.sample_shards)
+      # Each device keeps the rows it gathered: the loss's batch mean becomes an all-reduce.
+      batch = jax.lax.with_sharding_constraint(batch, by_batch)
+      agent_state, m = agent.update(agent_state, batch, k_update)
+      return (agent_state, key), m
+
+    (agent_state, key), ms = jax.lax.scan(
+      one, (s.agent, s.key), None, length=sizes.updates_per_step
+    )
+    return s.replace(agent=agent_state, key=key), jax.tree.map(jnp.mean, ms)
+
+  return updates
+
+
+def _make_evaluate(agent, config, sizes, e_env, e_chunk, m, prefix, same_episodes, by_batch):
+  """Deterministic policy on ``m`` episodes of ``e_env`` per seed; stats of each env's first
+  episode that ends within ``eval_steps`` steps (sums of per-step metrics), as
+  ``<prefix>/<stat>``. ``same_episodes``: every seed drives the episodes of the one key."""
+  eval_step, eval_reset = batched(e_env.step, e_chunk), batched(e_env.reset, e_chunk)
+
+  def one_seed(agent_state, key):
+    k_reset, k_act = jax.random.split(key)
+    env_state = eval_reset(jax.random.split(k_reset, m))
+    if m % sizes.num_devices == 0:  # the episodes split over the devices like the training envs
+      env_state = jax.lax.with_sharding_constraint(env_state, by_batch)
+
+    def policy(obs):
+      return agent.act(agent_state, obs, k_act, deterministic=True)
+
+    result = rollout_lib.rollout(eval_step, policy, env_state, config.eval_steps)
+    return rollout_lib.first_episode_means(result, prefix)
+
+  def evaluate(state: TrainState, key):
+    n_seeds = sizes.num_seeds
+    keys = (
+      jnp.broadcast_to(key, (n_seeds,) + key.shape)
+      if same_episodes
+      else jax.random.split(key, n_seeds)
+    )
+    return jax.vmap(one_seed)(state.seeds.agent, keys)
+
+  return evaluate
+
+
 def make_train(
   config: Config,
   env,
@@ -214,45 +297,8 @@ def make_train(
     seeds = jax.vmap(init_seed)(jax.random.split(key, sizes.num_seeds))
     return TrainState(seeds, jnp.zeros((), jnp.int32), jnp.asarray(sizes.random_iters, jnp.int32))
 
-  def env_step(s: SeedState, iteration):
-    key, k_act, k_rand = jax.random.split(s.key, 3)
-    obs = s.env_state.obs
-    policy_action = agent.act(s.agent, obs, k_act, deterministic=False)
-    random_action = jax.random.uniform(k_rand, (n, a_size), minval=-1.0, maxval=1.0)
-    action = jnp.where(iteration < sizes.random_iters, random_action, policy_action)
-    next_state = step_envs(s.env_state, action)
-    done = next_state.done
-    truncated = next_state.info["truncation"] * done
-    terminated = done * (1.0 - truncated)
-    buffer = replay.insert(s.buffer, obs, action, next_state.reward, terminated, truncated)
-    episode = {k: s.tally[k] + next_state.metrics[k] for k in s.tally}
-    sums = {k: (v * done).sum() for k, v in episode.items()}
-    tally = {k: v * (1.0 - done) for k, v in episode.items()}
-    count = done.sum()
-    s = s.replace(
-      env_state=next_state,
-      buffer=buffer,
-      key=key,
-      episodes=s.episodes + count.astype(jnp.int32),
-      tally=tally,
-    )
-    return s, (sums, count)
-
-  def updates(s: SeedState):
-    def one(carry, _):
-      agent_state, key = carry
-      key, k_sample, k_update = jax.random.split(key, 3)
-      batch = replay.sample(s.buffer, k_sample, sizes.batch_size, sizes.sample_shards)
-      # Each device keeps the rows it gathered: the loss's batch mean becomes an all-reduce.
-      batch = jax.lax.with_sharding_constraint(batch, by_batch)
-      agent_state, m = agent.update(agent_state, batch, k_update)
-      return (agent_state, key), m
-
-    (agent_state, key), ms = jax.lax.scan(
-      one, (s.agent, s.key), None, length=sizes.updates_per_step
-    )
-    return s.replace(agent=agent_state, key=key), jax.tree.map(jnp.mean, ms)
-
+  env_step = _make_env_step(agent, step_envs, sizes)
+  updates = _make_updates(agent, sizes, by_batch)
   traces = {"chunk": 0}
 
   def chunk(state: TrainState):
@@ -297,34 +343,8 @@ def make_train(
     return TrainState(seeds, it, state.learn_from), out
 
   def make_evaluate(e_env, m: int, prefix: str, same_episodes: bool):
-    """Deterministic policy on ``m`` episodes of ``e_env`` per seed; stats of each env's first
-    episode that ends within ``eval_steps`` steps (sums of per-step metrics), as
-    ``<prefix>/<stat>``. ``same_episodes``: every seed drives the episodes of the one key."""
     e_chunk = env_chunk(e_env, m)
-    eval_step, eval_reset = batched(e_env.step, e_chunk), batched(e_env.reset, e_chunk)
-
-    def one_seed(agent_state, key):
-      k_reset, k_act = jax.random.split(key)
-      env_state = eval_reset(jax.random.split(k_reset, m))
-      if m % num_devices == 0:  # the episodes split over the devices like the training envs
-        env_state = jax.lax.with_sharding_constraint(env_state, by_batch)
-
-      def policy(obs):
-        return agent.act(agent_state, obs, k_act, deterministic=True)
-
-      result = rollout_lib.rollout(eval_step, policy, env_state, config.eval_steps)
-      return rollout_lib.first_episode_means(result, prefix)
-
-    def evaluate(state: TrainState, key):
-      n_seeds = sizes.num_seeds
-      keys = (
-        jnp.broadcast_to(key, (n_seeds,) + key.shape)
-        if same_episodes
-        else jax.random.split(key, n_seeds)
-      )
-      return jax.vmap(one_seed)(state.seeds.agent, keys)
-
-    return evaluate
+    return _make_evaluate(agent, config, sizes, e_env, e_chunk, m, prefix, same_episodes, by_batch)
 
   evaluate = make_evaluate(eval_env, config.eval_envs, "eval", same_episodes=False)
 
