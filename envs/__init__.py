@@ -22,7 +22,9 @@ from collections.abc import Mapping
 
 from brax import envs as brax_envs
 
-from envs.driving import EPISODE_METRICS, OBS_MODES, SENSOR_SIZE, CarTrack, Config
+from envs.control import EPISODE_METRICS
+from envs.driving import CarTrack
+from envs.driving_config import OBS_MODES, SENSOR_SIZE, Config
 from envs.wrappers import AutoReset, wrap_for_training
 
 _REGISTRY: dict[str, dict[str, Any]] = {

@@ -255,7 +255,7 @@ def summarize(per_route: dict) -> dict:
 
 def reference_policy(obs):
   """The pure-pursuit lane keeper on the tracking sensor (a sanity row, not a learner)."""
-  from envs.driving import lane_keeping_action
+  from envs.control import lane_keeping_action
 
   sensor = obs["sensor"] if isinstance(obs, dict) else obs
   return jax.vmap(lane_keeping_action)(sensor)

@@ -3,7 +3,7 @@
 import jax.numpy as jnp
 import numpy as np
 from envs import track as track_lib
-from envs.driving import _quat_yaw
+from envs.control import _quat_yaw
 
 
 def _with_pose(state, x, y, yaw, speed=0.0):

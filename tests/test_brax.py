@@ -19,7 +19,7 @@ import pytest
 
 import envs
 from envs import brax_compat
-from envs.driving import lane_keeping_action
+from envs.control import lane_keeping_action
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

@@ -25,7 +25,7 @@ SPEC = camera_lib.CameraSpec(16, 16, 90.0, (0.8, 0.0, 0.9), 12.0, 50.0)
 
 def _random_rotation(key):
   q = jax.random.normal(key, (4,))
-  return envs.driving.quat_to_mat(q)
+  return envs.control.quat_to_mat(q)
 
 
 def _yaw_pitch(yaw, pitch):

@@ -51,9 +51,7 @@ def test_road_below_horizon_sky_above(fusion_env):
   rgb, depth = render(state)
   rgb, depth = np.asarray(rgb), np.asarray(depth)
   assert np.all(depth[0] == env.config.max_depth)  # top row: sky
-  np.testing.assert_allclose(
-    rgb[0].mean(0), np.asarray(envs.driving.weather_lib.default().sky), atol=0.2
-  )
+  np.testing.assert_allclose(rgb[0].mean(0), np.asarray(envs.weather.default().sky), atol=0.2)
   bottom = rgb[-1, rgb.shape[1] // 2]  # bottom centre: asphalt ahead of the car (grey)
   assert np.all(depth[-1] < 5.0)
   assert np.ptp(bottom) < 0.05 and 0.2 < bottom.mean() < 0.5

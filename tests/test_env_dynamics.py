@@ -5,8 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import envs
-from envs.driving import shaped_reward
+from envs.control import shaped_reward
 from tests.env_helpers import _on_route, _with_pose, _yaw  # noqa: F401
 
 

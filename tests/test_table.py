@@ -102,7 +102,7 @@ def test_route_sensor_holds_no_look_ahead_but_the_image_does():
   assert 17.0 > 10 * spacing
 
   sensors = {}
-  for variant in envs.driving.SENSOR_VARIANTS:
+  for variant in envs.driving_config.SENSOR_VARIANTS:
     env = envs.load("CarTrack", config_overrides={**cfg, "sensor": variant})
     f = jax.jit(env.sensor)
     sensors[variant] = (np.asarray(f(state)), np.asarray(f(moved)))
