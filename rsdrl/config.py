@@ -7,8 +7,8 @@ exist: every range and finiteness check runs once, whenever a config is built or
 on a CPU) and from a named protocol. Each key's documentation is in its field's metadata
 (``FIELDS[name].metadata["doc"]``), which the CLI's ``--help`` prints beside the resolved value.
 
-Strings are never parsed here: the CLI (``train/cli.py``) turns ``--set key=value`` into typed
-values, once, at the edge. Env-side keys live in ``env_overrides`` (as sorted ``(key, value)``
+A ``Config`` never parses strings: ``parse_overrides`` turns ``--set key=value`` into typed
+values by each key's type, called once at the edge (``train/cli.py``, the benchmarks). Env-side keys live in ``env_overrides`` (as sorted ``(key, value)``
 pairs, so the config stays hashable) and are handed to ``envs.make`` untouched, where the env's
 own config checks them.
 """
@@ -19,7 +19,8 @@ import dataclasses
 import hashlib
 import json
 import math
-from typing import Optional
+import typing
+from typing import Any, Optional
 
 ALGOS = ("sac", "ddpg")
 COMPUTE_DTYPES = ("float32", "bfloat16")
@@ -295,3 +296,72 @@ def _validate_sizes(config: Config) -> None:
     raise ValueError(
       f"chunk_steps={config.chunk_steps} must divide steps_per_epoch={config.steps_per_epoch}"
     )
+
+
+_HINTS = typing.get_type_hints(Config)
+_TRUE, _FALSE = ("1", "true", "yes", "on"), ("0", "false", "no", "off")
+
+
+def parse_value(key: str, text: str, hint: Any = None) -> Any:
+  """``text`` as a value of type ``hint`` (a type hint; None: a literal bool / int / float /
+  str); ValueError naming the key and the expected type."""
+  text = text.strip()
+  args = [a for a in typing.get_args(hint) if a is not type(None)]
+  optional = type(None) in typing.get_args(hint)
+  typ = args[0] if args else hint
+  if optional and text.lower() in ("none", "null"):
+    return None
+  try:
+    if typ is None:  # untyped: the most specific literal
+      for cast in (lambda t: parse_value(key, t, bool), int, float):
+        try:
+          return cast(text)
+        except ValueError:
+          pass
+      return text
+    if typ is bool:
+      if text.lower() in _TRUE + _FALSE:
+        return text.lower() in _TRUE
+      raise ValueError
+    if typ is int:
+      number = float(text.replace("_", ""))
+      if not number.is_integer():
+        raise ValueError
+      return int(number)
+    if typ is float:
+      return float(text)
+    if typ is tuple:
+      parts = [p for p in text.strip("()[] ").split(",") if p.strip()]
+      numbers = [float(p) for p in parts]
+      return tuple(int(x) if x.is_integer() and "." not in p else x for x, p in zip(numbers, parts))
+    return text
+  except (ValueError, OverflowError):
+    name = getattr(typ, "__name__", str(typ))
+    raise ValueError(f"bad value {text!r} for config key {key!r}: expected {name}") from None
+
+
+def parse_overrides(pairs, env_types: dict | None) -> tuple[dict, dict]:
+  """``["batch_size=128", "env.image_height=32"]`` -> (training overrides, env overrides),
+  typed; ValueError naming the key and the valid keys. ``env_types``: {key: type} of the env's
+  config (``envs.config_types``), None to take env values as literals."""
+  agent, env = {}, {}
+  for pair in pairs:
+    if "=" not in pair:
+      raise ValueError(f"--set expects KEY=VALUE, got {pair!r}")
+    key, text = (part.strip() for part in pair.split("=", 1))
+    if key.startswith("env."):
+      key = key[4:]
+      if key == "obs":
+        raise ValueError("set the observation with --obs, not env.obs")
+      if env_types is not None and key not in env_types:
+        raise ValueError(
+          f"unknown env config key {key!r}; valid keys: "
+          + ", ".join(sorted(k for k in env_types if k != "obs"))
+        )
+      env[key] = parse_value(f"env.{key}", text, env_types[key] if env_types else None)
+    else:
+      if key not in FIELDS or key == "env_overrides":
+        valid = ", ".join(sorted(k for k in FIELDS if k != "env_overrides"))
+        raise ValueError(f"unknown config key {key!r}; valid keys: {valid}")
+      agent[key] = parse_value(key, text, _HINTS[key])
+  return agent, env

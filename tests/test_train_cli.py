@@ -18,7 +18,7 @@ import rsdrl.loop
 import rsdrl.trainer
 from rsdrl import checkpoint, sac
 from rsdrl.checkpoint import RunError
-from rsdrl.config import Config
+from rsdrl.config import Config, parse_overrides
 import envs
 from train import cli
 
@@ -129,13 +129,14 @@ def test_protocol_keys_per_obs_and_explicit_values_win():
 
 def test_pasted_suggestions_parse():
   """The fixes that errors suggest are accepted by the parser as printed."""
-  agent, _ = cli.parse_overrides(["replay_capacity=1045429", "total_steps=1_000_000"], "CarTrack")
+  cartrack = envs.config_types("CarTrack")
+  agent, _ = parse_overrides(["replay_capacity=1045429", "total_steps=1_000_000"], cartrack)
   assert agent == {"replay_capacity": 1045429, "total_steps": 1_000_000}
   # Integer options read numbers as --set does; an unknown env key's list omits obs (refused).
   args = cli.build_parser().parse_args(["--steps", "2e6", "--num-envs", "1_024", "--seed", "3"])
   assert (args.steps, args.num_envs, args.seed) == (2_000_000, 1024, 3)
   with pytest.raises(ValueError, match="valid keys: ") as info:
-    cli.parse_overrides(["env.lane_widht=4"], "CarTrack")
+    parse_overrides(["env.lane_widht=4"], cartrack)
   valid = str(info.value).split("valid keys: ")[1].split(", ")
   assert "lane_width" in valid and "obs" not in valid
 

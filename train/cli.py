@@ -1,9 +1,10 @@
 """``python -m train``: parse options, resolve the preset, build the env, call ``rsdrl.loop.run``.
 
 This is the edge where strings become values: ``--set key=value`` is parsed here, once, by the
-type of the key (``rsdrl.config.Config`` for training keys, the env's config for ``env.*``
-keys). Every check (algo, obs, config keys and values, env name and env keys, memory, run
-folder, checkpoint compatibility) happens before anything is compiled.
+type of the key (``rsdrl.config.parse_overrides``: ``Config``'s types for training keys, the
+env's config for ``env.*`` keys). Every check (algo, obs, config keys and values, env name
+and env keys, memory, run folder, checkpoint compatibility) happens before anything is
+compiled.
 """
 
 from __future__ import annotations
@@ -14,13 +15,11 @@ import math
 import signal
 import sys
 import time
-import typing
 from pathlib import Path
-from typing import Any
 
 import envs
 from rsdrl import presets
-from rsdrl.config import ALGOS, FIELDS, PRESET_KEYS, Config
+from rsdrl.config import ALGOS, FIELDS, PRESET_KEYS, Config, parse_overrides, parse_value
 
 _CLI_KEYS = {
   "algo": "algo",
@@ -30,73 +29,6 @@ _CLI_KEYS = {
   "steps": "total_steps",
   "num_envs": "num_envs",
 }
-_HINTS = typing.get_type_hints(Config)
-_TRUE, _FALSE = ("1", "true", "yes", "on"), ("0", "false", "no", "off")
-
-
-def parse_value(key: str, text: str, hint: Any = None) -> Any:
-  """``text`` as a value of type ``hint`` (a type hint; None: a literal bool / int / float /
-  str); ValueError naming the key and the expected type."""
-  text = text.strip()
-  args = [a for a in typing.get_args(hint) if a is not type(None)]
-  optional = type(None) in typing.get_args(hint)
-  typ = args[0] if args else hint
-  if optional and text.lower() in ("none", "null"):
-    return None
-  try:
-    if typ is None:  # untyped: the most specific literal
-      for cast in (lambda t: parse_value(key, t, bool), int, float):
-        try:
-          return cast(text)
-        except ValueError:
-          pass
-      return text
-    if typ is bool:
-      if text.lower() in _TRUE + _FALSE:
-        return text.lower() in _TRUE
-      raise ValueError
-    if typ is int:
-      number = float(text.replace("_", ""))
-      if not number.is_integer():
-        raise ValueError
-      return int(number)
-    if typ is float:
-      return float(text)
-    if typ is tuple:
-      parts = [p for p in text.strip("()[] ").split(",") if p.strip()]
-      numbers = [float(p) for p in parts]
-      return tuple(int(x) if x.is_integer() and "." not in p else x for x, p in zip(numbers, parts))
-    return text
-  except (ValueError, OverflowError):
-    name = getattr(typ, "__name__", str(typ))
-    raise ValueError(f"bad value {text!r} for config key {key!r}: expected {name}") from None
-
-
-def parse_overrides(pairs, env_spec: str) -> tuple[dict, dict]:
-  """``["batch_size=128", "env.image_height=32"]`` -> (training overrides, env overrides),
-  typed; ValueError naming the key and the valid keys."""
-  env_types = envs.config_types(env_spec) if env_spec else None
-  agent, env = {}, {}
-  for pair in pairs:
-    if "=" not in pair:
-      raise ValueError(f"--set expects KEY=VALUE, got {pair!r}")
-    key, text = (part.strip() for part in pair.split("=", 1))
-    if key.startswith("env."):
-      key = key[4:]
-      if key == "obs":
-        raise ValueError("set the observation with --obs, not env.obs")
-      if env_types is not None and key not in env_types:
-        raise ValueError(
-          f"unknown env config key {key!r}; valid keys: "
-          + ", ".join(sorted(k for k in env_types if k != "obs"))
-        )
-      env[key] = parse_value(f"env.{key}", text, env_types[key] if env_types else None)
-    else:
-      if key not in FIELDS or key == "env_overrides":
-        valid = ", ".join(sorted(k for k in FIELDS if k != "env_overrides"))
-        raise ValueError(f"unknown config key {key!r}; valid keys: {valid}")
-      agent[key] = parse_value(key, text, _HINTS[key])
-  return agent, env
 
 
 def _config_table() -> str:
@@ -269,7 +201,8 @@ def make_config(args, parser) -> tuple[Config, Path]:
       base = Config.from_dict(stored)
   env_spec = args.env or base.env
   try:
-    agent_overrides, env_overrides = parse_overrides(args.set, env_spec)
+    env_types = envs.config_types(env_spec) if env_spec else None
+    agent_overrides, env_overrides = parse_overrides(args.set, env_types)
   except ValueError as e:
     parser.error(str(e))
   explicit = {
