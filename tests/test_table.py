@@ -9,7 +9,10 @@ import numpy as np
 import pytest
 
 import envs
-from eval import evaluate, speed_trade, table
+from eval import evaluate
+from eval.table import parts as table_parts
+from eval.table import plots, protocol, report, scoring, speed_trade
+from eval.table.__main__ import main as table_main
 
 
 # ---- statistics -------------------------------------------------------------------------------
@@ -57,7 +60,7 @@ def test_lateral_statistics_against_hand_values():
   assert s["rmse_std"] == pytest.approx((rmse1 - 0.5) / 2)
   assert (s["routes"], s["goals"], s["failed"], s["failed_routes"]) == (2, 1, 1, [1])
   assert s["steps"] == 15
-  assert table.best_and_worst(per_route) == (0, 1)
+  assert scoring.best_and_worst(per_route) == (0, 1)
 
 
 def test_constant_offset_single_route():
@@ -73,7 +76,7 @@ def test_constant_offset_single_route():
 def test_discounted_returns_against_hand_values():
   reward = np.array([[1.0, 2.0, 3.0, 9.0], [4.0, 5.0, 9.0, 9.0]])
   alive = np.array([[1, 1, 1, 0], [1, 1, 0, 0]])  # masked steps hold garbage
-  got = speed_trade.discounted_returns(reward, alive, (0.5, 1.0))
+  got = scoring.discounted_returns(reward, alive, (0.5, 1.0))
   np.testing.assert_allclose(got[0.5], [1 + 0.5 * 2 + 0.25 * 3, 4 + 0.5 * 5])
   np.testing.assert_allclose(got[1.0], [6.0, 9.0])
 
@@ -131,17 +134,17 @@ def test_rgb_only_camera_and_variant_errors():
 
 # ---- the table driver ---------------------------------------------------------------------------
 def test_parts_and_names():
-  names = [p.name for p in table.parts(table.PAPER_PROTOCOL)]
+  names = [p.name for p in protocol.parts(protocol.PAPER_PROTOCOL)]
   assert len(names) == len(set(names))
   assert "sac-sensor.s0-2" in names and "sac-fusion.s0" in names and "ddpg-image.s2" in names
   assert "sac-sensor-world.s0-2" in names and "sac-fusion-rgbd.s0" in names
-  rows = {p.row.name for p in table.parts(table.PAPER_PROTOCOL, extra=False)}
-  assert rows == set(table.PAPER_TABLE)
+  rows = {p.row.name for p in protocol.parts(protocol.PAPER_PROTOCOL, extra=False)}
+  assert rows == set(protocol.PAPER_TABLE)
   # Rows differ in algo and obs; rows with an image also compute their convs in bf16.
-  by_name = {p.name: p for p in table.parts(table.PAPER_PROTOCOL)}
-  fusion, _ = table.make_config(table.PAPER_PROTOCOL, by_name["ddpg-fusion.s1"])
-  sensor, by_episodes = table.make_config(table.PAPER_PROTOCOL, by_name["sac-sensor.s0-2"])
-  assert by_episodes and sensor.total_episodes == fusion.total_episodes == 5000
+  by_name = {p.name: p for p in protocol.parts(protocol.PAPER_PROTOCOL)}
+  fusion = protocol.make_config(protocol.PAPER_PROTOCOL, by_name["ddpg-fusion.s1"])
+  sensor = protocol.make_config(protocol.PAPER_PROTOCOL, by_name["sac-sensor.s0-2"])
+  assert sensor.total_episodes == fusion.total_episodes == 5000
   assert (fusion.algo, fusion.obs, fusion.seed, fusion.num_seeds) == ("ddpg", "fusion", 1, 1)
   assert fusion.compute_dtype == "bfloat16" and sensor.compute_dtype == "float32"
   env = dict(fusion.env_overrides)
@@ -155,7 +158,9 @@ def test_small_table_end_to_end(tmp_path):
   """One real part of the tiny protocol (SAC sensor, 2 vmapped seeds), then the full report."""
   out, runs = tmp_path / "table1", tmp_path / "runs"
   logs = []
-  rows = table.run_table(table.SMALL_PROTOCOL, out, runs, only=["sac-sensor"], log=logs.append)
+  rows = table_parts.run_table(
+    protocol.SMALL_PROTOCOL, out, runs, only=["sac-sensor"], log=logs.append
+  )
   for name in (
     "table1.md",
     "table1.json",
@@ -209,7 +214,7 @@ def test_small_table_end_to_end(tmp_path):
   per_route = [seed["summary"]["steps"] / 4 for seed in part["eval"]]
   assert row["steps_per_route"]["per_seed"] == pytest.approx(per_route)
   assert row["steps_per_route"]["mean"] == pytest.approx(np.mean(per_route))
-  points = table.speed_error_points(rows, table.load_parts(out))["SAC Sensor-based"]
+  points = plots.speed_error_points(rows, protocol.load_parts(out))["SAC Sensor-based"]
   expected = [(n, seed["summary"]["rmse_mean"]) for n, seed in zip(per_route, part["eval"])]
   np.testing.assert_allclose([p[:2] for p in points], expected)
   assert not any("warning:" in line for line in logs)  # the protocol's splits: nothing to warn of
@@ -217,7 +222,7 @@ def test_small_table_end_to_end(tmp_path):
   assert part["budget"]["agent_kept_at_budget"] == kept and row["agent_kept_at_budget"] == [kept]
   # A done part is not run again.
   logs.clear()
-  table.run_table(table.SMALL_PROTOCOL, out, runs, only=["sac-sensor"], log=logs.append)
+  table_parts.run_table(protocol.SMALL_PROTOCOL, out, runs, only=["sac-sensor"], log=logs.append)
   assert not any(line.startswith("part ") for line in logs)
   assert "skipped sac-sensor.s0-1: already done" in logs
   # A part done under other settings (a protocol changed since) is refused, named with the
@@ -226,11 +231,11 @@ def test_small_table_end_to_end(tmp_path):
   part["config"]["updates_per_step"] = 99
   path.write_text(json.dumps(part))
   before = path.read_bytes()
-  assert table.stale_keys(table.SMALL_PROTOCOL, part) == {"updates_per_step": (99, 1)}
+  assert protocol.stale_keys(protocol.SMALL_PROTOCOL, part) == {"updates_per_step": (99, 1)}
   with pytest.raises(
     ValueError, match=r"sac-sensor\.s0-1\.json: updates_per_step 99 \(protocol now 1\)"
   ):
-    table.run_table(table.SMALL_PROTOCOL, out, runs, only=["ddpg-sensor"], log=logs.append)
+    table_parts.run_table(protocol.SMALL_PROTOCOL, out, runs, only=["ddpg-sensor"], log=logs.append)
   assert path.read_bytes() == before and not (out / "parts/ddpg-sensor.s0-1.json").exists()
   # The speed-trade diagnostic on the same run: each seed's two agents on 3 validation routes;
   # at discount 1 the discounted return is the rollout's own undiscounted one.
@@ -251,7 +256,7 @@ def test_time_limit_sends_sigterm():
   got = []
   old = signal.signal(signal.SIGTERM, lambda signum, frame: got.append(signum))
   try:
-    with table._TimeLimit(1.0):
+    with table_parts._TimeLimit(1.0):
       deadline = time.monotonic() + 5
       while not got and time.monotonic() < deadline:
         time.sleep(0.05)
@@ -321,18 +326,18 @@ def test_output_paths_are_checked_before_the_work(tmp_path, capsys):
   # Table I: a report from no parts would blank a committed table; a broken part file is named.
   out = tmp_path / "table1"
   (out / "parts").mkdir(parents=True)
-  assert table.main(["--small", "--report", "--out", str(out)]) == 2
+  assert table_main(["--small", "--report", "--out", str(out)]) == 2
   assert "no parts done under" in capsys.readouterr().err and not (out / "table1.md").exists()
   for broken in ("{broken", '[{"part": 1}]'):
     (out / "parts" / "x.json").write_text(broken)
     for argv in (["--report"], ["--list"]):
-      assert table.main(["--small", *argv, "--out", str(out)]) == 2
+      assert table_main(["--small", *argv, "--out", str(out)]) == 2
       assert f"{out / 'parts' / 'x.json'}: not a part JSON" in capsys.readouterr().err
   (out / "parts" / "x.json").unlink()
-  assert table.main(["--small", "--no-extra", "--part", "sac-sensor-world", "--out", str(out)]) == 2
+  assert table_main(["--small", "--no-extra", "--part", "sac-sensor-world", "--out", str(out)]) == 2
   assert "extra rows are off: drop --no-extra" in capsys.readouterr().err
   with pytest.raises(SystemExit):
-    table.main(["--small", "--protocol=paper", "--report"])
+    table_main(["--small", "--protocol=paper", "--report"])
   assert "give --small or --protocol, not both" in capsys.readouterr().err
   assert afile.read_text() == "keep"
 
@@ -348,19 +353,19 @@ def test_returns_at_equal_env_steps():
     "b.s0": {"row": "b", "curve": curve([7.0])},
   }
   rows = [{"row": "a", "label": "A"}, {"row": "b", "label": "B"}, {"row": "c", "label": "C"}]
-  got = table.returns_at_steps(rows, done, milestones=(100, 300, 400), window=2)
+  got = report.returns_at_steps(rows, done, milestones=(100, 300, 400), window=2)
   # 100: seeds 1 and 2; 300: mean(None, 3) = 3 and mean(4, 6) = 5; 400: seed 1 stopped at 300.
   assert got["A"] == [(1.5, 0.5), (4.0, 1.0), None]
   assert got["B"] == [(7.0, 0.0), None, None] and "C" not in got
-  text = table.returns_markdown(got, milestones=(100, 300, 400))
+  text = report.returns_markdown(got, milestones=(100, 300, 400))
   assert "| A | 2 ± 0 | 4 ± 1 |  |" in text
 
 
 def test_no_part_starts_without_time_for_it(tmp_path):
   """A part that cannot finish in the time left is not started (it would only end incomplete)."""
   logs = []
-  table.run_table(
-    table.PAPER_PROTOCOL,
+  table_parts.run_table(
+    protocol.PAPER_PROTOCOL,
     tmp_path / "t",
     tmp_path / "runs",
     only=["sac-fusion.s0"],
@@ -375,17 +380,16 @@ def test_a_users_signal_stops_the_table(tmp_path, monkeypatch, capsys):
   """A SIGINT / SIGTERM that stopped a part's training (not the table's own time limit) records
   no part, starts no further part, and exits 128 + the signal; the run's loop is replaced by one
   that reports such a stop."""
-  _, config_cls, resolve = table._train_api()
   calls = []
 
   def stopped_run(config, env, run_dir, **kw):
     calls.append((run_dir.name, kw["resume_hint"]))
     return {"episodes": 0, "env_steps": 0, "perf": {"stopped_by": "SIGINT"}, "metrics": {}}
 
-  monkeypatch.setattr(table, "_train_api", lambda: (stopped_run, config_cls, resolve))
+  monkeypatch.setattr(table_parts, "run", stopped_run)
   out, runs = tmp_path / "t", tmp_path / "runs"
   argv = ["--small", "--part", "sac-sensor", "--part", "ddpg-sensor"]
-  assert table.main([*argv, "--out", str(out), "--runs", str(runs)]) == 128 + signal.SIGINT
+  assert table_main([*argv, "--out", str(out), "--runs", str(runs)]) == 128 + signal.SIGINT
   assert calls == [("sac-sensor.s0-1", "")]  # the loop's stop line: no --resume hint
   assert not (out / "parts").exists()
   captured = capsys.readouterr()

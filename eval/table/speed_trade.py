@@ -11,7 +11,7 @@ distance driven over the control step (25 per metre at 0.04 s), nearly the same 
 while under a discount whose horizon 1 / (1 - gamma) is shorter than a route, arriving sooner
 is worth more than driving closer to the lane centre.
 
-    python -m eval.speed_trade --run RUN --out docs/results/table1/speed_trade/PART.json
+    python -m eval.table.speed_trade --run RUN --out docs/results/table1/speed_trade/PART.json
 """
 
 from __future__ import annotations
@@ -20,16 +20,14 @@ import argparse
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
 
+from eval import evaluate, provenance
+from eval.table.scoring import discounted_returns, rollout_seeds, seed_slice
+from rsdrl import checkpoint
+
 DISCOUNTS = (0.99, 0.995, 0.998, 0.999, 1.0)
-
-
-def discounted_returns(reward, alive, discounts) -> dict:
-  """{gamma: per-route sum_t gamma^t r_t over the route's steps} from (R, T) traces."""
-  reward = np.where(np.asarray(alive) > 0, np.asarray(reward, np.float64), 0.0)
-  t = np.arange(reward.shape[1])
-  return {g: (reward * float(g) ** t).sum(1) for g in discounts}
 
 
 def agent_summary(per_route: dict, discounts) -> dict:
@@ -47,11 +45,6 @@ def agent_summary(per_route: dict, discounts) -> dict:
 
 def compare(run_dir: Path, routes: int, discounts=DISCOUNTS, log=print) -> dict:
   """Both agents of every seed of ``run_dir`` on ``routes`` validation routes."""
-  import jax
-
-  from eval import evaluate, provenance, table
-  from rsdrl import checkpoint
-
   config = checkpoint.read_config(run_dir)
   found = checkpoint.read_val_best(run_dir)
   if found is None:
@@ -62,12 +55,12 @@ def compare(run_dir: Path, routes: int, discounts=DISCOUNTS, log=print) -> dict:
   discounts = tuple(sorted({*discounts, config.discount}))
   env = evaluate.held_out_env(config, validation=True)
   start = time.perf_counter()
-  rollouts = table.rollout_seeds(run_dir, config, env, routes, None, ("final", "val_best"))
+  rollouts = rollout_seeds(run_dir, config, env, routes, None, ("final", "val_best"))
   seeds = []
   for i in range(config.num_seeds):
     entry = {"seed_index": i, "seed": config.seed + i}
     for which, per_seed in rollouts.items():
-      entry[which] = agent_summary(table.seed_slice(per_seed, i), discounts)
+      entry[which] = agent_summary(seed_slice(per_seed, i), discounts)
     entry["val_best"]["chosen_at_env_steps"] = meta["chosen_at_env_steps"][i]
     seeds.append(entry)
   # Per discount: how many seeds' final agent earns more than their validation-best one.
@@ -106,20 +99,15 @@ def compare(run_dir: Path, routes: int, discounts=DISCOUNTS, log=print) -> dict:
 
 
 def main(argv=None):
-  parser = argparse.ArgumentParser(prog="python -m eval.speed_trade", description=__doc__)
+  parser = argparse.ArgumentParser(prog="python -m eval.table.speed_trade", description=__doc__)
   parser.add_argument("--run", required=True, help="a run folder trained with val_every")
   parser.add_argument("--routes", type=int, default=32, help="validation routes per agent")
   parser.add_argument("--out", help="write the JSON here")
   args = parser.parse_args(argv)
   if args.routes <= 0:
     parser.error(f"--routes must be positive, got {args.routes}")
-  from eval import evaluate
-  from eval.provenance import output_problem
-
-  if args.out and (problem := output_problem(args.out)):
+  if args.out and (problem := provenance.output_problem(args.out)):
     parser.error(f"--out {args.out}: {problem}")
-  from rsdrl import checkpoint
-
   try:
     payload = compare(Path(args.run), args.routes)
   except (checkpoint.RunError, FileNotFoundError, ValueError) as e:

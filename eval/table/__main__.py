@@ -1,0 +1,119 @@
+"""Table I, in parts: six configurations x seeds under one protocol, each part trained, scored on
+the 25 held-out routes and kept as OUT/parts/<part>.json; a done part never runs again.
+
+    python -m eval.table --list                      # the parts and which are done
+    python -m eval.table --time-limit 540            # run pending parts that fit, then report
+    python -m eval.table --part sac-fusion.s0        # one part, then report
+    python -m eval.table --report                    # only rewrite the report from done parts
+    python -m eval.table --small --out /tmp/t1       # the tiny CPU variant (tests, SMALL=1)
+
+A part stopped by --time-limit before its budget is still scored, and marked incomplete in its
+JSON and in the table (--redo-incomplete reruns it). The report (OUT/table1.md, table1.json,
+rewards.png, paths.png, speed_error.png) is rewritten after every part from whatever is done.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+from pathlib import Path
+
+from eval.table.parts import Interrupted, run_table
+from eval.table.protocol import (
+  PROTOCOLS,
+  RESULTS,
+  check_not_stale,
+  load_parts,
+  parts,
+  stale_keys,
+)
+from eval.table.report import report
+from rsdrl.checkpoint import RunError
+
+
+def _parser() -> argparse.ArgumentParser:
+  parser = argparse.ArgumentParser(
+    prog="python -m eval.table",
+    description=__doc__,
+    formatter_class=argparse.RawDescriptionHelpFormatter,
+  )
+  parser.add_argument("--protocol", choices=sorted(PROTOCOLS), help="default: paper")
+  parser.add_argument("--small", action="store_true", help="the tiny CPU protocol (SMALL=1)")
+  parser.add_argument("--out", help="output folder (default: docs/results/table1, or a temp dir)")
+  parser.add_argument("--runs", default="runs/table1", help="folder of the training runs")
+  parser.add_argument("--part", action="append", help="run only this part or row (repeatable)")
+  parser.add_argument("--time-limit", type=float, help="seconds for this command, in total")
+  parser.add_argument("--redo-incomplete", action="store_true")
+  parser.add_argument("--no-extra", action="store_true", help="only the six main rows")
+  parser.add_argument("--list", action="store_true", help="list the parts and their status")
+  parser.add_argument("--report", action="store_true", help="only rewrite the report")
+  return parser
+
+
+def _list(protocol: dict, out: Path, extra: bool) -> int:
+  """Prints every part and its state (pending, done, incomplete, stale)."""
+  try:
+    done = load_parts(out)
+  except ValueError as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+  for p in parts(protocol, extra):
+    state = "pending"
+    if p.name in done:
+      state = "done" if done[p.name]["complete"] else "incomplete"
+      if stale_keys(protocol, done[p.name]):
+        state += ", under other settings (stale)"
+    print(f"{p.name:<32} {state}")
+  return 0
+
+
+def main(argv=None) -> int:
+  parser = _parser()
+  args = parser.parse_args(argv)
+  if args.small and args.protocol is not None:
+    parser.error("--small is the small protocol: give --small or --protocol, not both")
+  if args.time_limit is not None and not args.time_limit > 0:
+    parser.error(f"--time-limit must be positive seconds, got {args.time_limit}")
+  protocol = PROTOCOLS["small" if args.small else args.protocol or "paper"]
+  if args.out:
+    out = Path(args.out)
+  elif protocol["name"] == "paper":
+    out = RESULTS
+  else:
+    out = Path(tempfile.gettempdir()) / f"rsdrl-table1-{protocol['name']}"
+  if out.exists() and not out.is_dir():
+    parser.error(f"--out {out} is a file; expected the table's folder")
+  if args.list:
+    return _list(protocol, out, not args.no_extra)
+  try:
+    if args.report:
+      done = load_parts(out)
+      if not done:  # nothing to report: leave a committed table as it is
+        raise ValueError(f"no parts done under {out / 'parts'}: nothing to report")
+      check_not_stale(protocol, out, done)
+      report(protocol, out)
+      return 0
+    run_table(
+      protocol,
+      out,
+      Path(args.runs),
+      args.part,
+      args.time_limit,
+      args.redo_incomplete,
+      extra=not args.no_extra,
+    )
+  except ValueError as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+  except (RunError, MemoryError) as e:  # a part's run refused (folder, memory)
+    print(f"error: {e}", file=sys.stderr)
+    return 1
+  except Interrupted as e:
+    print(f"stopped by {e}: the table's report was not rewritten", file=sys.stderr)
+    return 128 + e.signum
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

@@ -1,0 +1,221 @@
+"""The parts runner: trains one part's seeds through the library's loop, scores each seed's
+final checkpoint (and validation-best agent) on the held-out routes, and writes
+``OUT/parts/<part>.json``; ``run_table`` runs the pending parts while time is left."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import time
+from pathlib import Path
+
+import jax
+
+import envs  # first: its quiet mjx import (envs/brax_compat.py)
+from eval import evaluate, provenance
+from eval.curves import read_metrics
+from eval.table.protocol import Part, check_not_stale, load_parts, make_config, parts
+from eval.table.report import report
+from eval.table.scoring import evaluate_run
+from rsdrl.checkpoint import read_val_best
+from rsdrl.loop import run
+
+
+class Interrupted(Exception):
+  """A user's SIGINT / SIGTERM stopped a part's training: no part is recorded or started."""
+
+  def __init__(self, signame: str):
+    super().__init__(signame)
+    self.signum = int(signal.Signals[signame])
+
+
+class _TimeLimit:
+  """After `seconds`, sends this process SIGTERM: the training loop then saves and stops.
+  `fired` tells that stop from a user's signal."""
+
+  def __init__(self, seconds: float | None):
+    self.seconds = seconds
+    self.fired = False
+
+  def _fire(self, *_):
+    self.fired = True
+    os.kill(os.getpid(), signal.SIGTERM)
+
+  def __enter__(self):
+    if self.seconds:
+      self._old = signal.signal(signal.SIGALRM, self._fire)
+      signal.setitimer(signal.ITIMER_REAL, max(self.seconds, 1.0))
+    return self
+
+  def __exit__(self, *exc):
+    if self.seconds:
+      signal.setitimer(signal.ITIMER_REAL, 0)
+      signal.signal(signal.SIGALRM, self._old)
+
+
+def curve_rows(metrics_path: Path, num_seeds: int) -> list[dict]:
+  """Per-seed (episodes, return) per logged epoch, from the loop's metrics.jsonl.
+
+  Uses per-seed lists `seeds/train/episodes` and `seeds/train/episode_return` where the loop
+  logs them; otherwise the seed mean (episodes are then the total over seeds / num_seeds)."""
+  out = []
+  for r in read_metrics(metrics_path):
+    if "seeds/train/episodes" in r and "seeds/train/episode_return" in r:
+      episodes, ret = r["seeds/train/episodes"], r["seeds/train/episode_return"]
+    elif "train/episode_return" in r:
+      episodes = [r["train/episodes"] / num_seeds]
+      ret = [r["train/episode_return"]]
+    else:
+      continue
+    out.append({"env_steps": r["env_steps"], "episodes": episodes, "episode_return": ret})
+  return out
+
+
+def _train(config, part: Part, run_dir: Path, time_limit: float | None, log) -> tuple[dict, float]:
+  """The part's training run from scratch: (the loop's result, seconds). Raises Interrupted
+  when a user's signal (not the time limit) stopped it."""
+  env_keys = {**dict(config.env_overrides), "obs": config.obs}
+  env = envs.make(config.env, env_keys)
+  eval_env = envs.make(config.env, env_keys, held_out=True)
+  val_env = envs.make(config.env, env_keys, validation=True) if config.val_every else None
+  if run_dir.exists():
+    shutil.rmtree(run_dir)  # an unfinished attempt: parts restart from scratch
+  log(f"part {part.name}: {config.algo}/{config.obs}, seeds {part.seeds}, {run_dir}")
+  start = time.perf_counter()
+  # A part is never resumed (an unfinished attempt restarts), so the loop's stop line gets no
+  # "--resume" hint; the lines below say what happens to the part.
+  with _TimeLimit(time_limit) as limit:
+    result = run(config, env, run_dir, log=log, eval_env=eval_env, val_env=val_env, resume_hint="")
+  train_s = time.perf_counter() - start
+  stopped = result["perf"].get("stopped_by")
+  if stopped is not None and not limit.fired:
+    log(
+      f"part {part.name}: stopped by {stopped} after "
+      f"{result['episodes'] / config.num_seeds:.0f} episodes/seed; "
+      "not recorded, and no further part starts (a part trains again from the beginning "
+      "the next time it runs)"
+    )
+    raise Interrupted(stopped)
+  return result, train_s
+
+
+def _score(run_dir: Path, config, protocol: dict) -> tuple[list[dict], dict | None]:
+  """(per-seed held-out results of the final checkpoint, the validation-best reading or None).
+
+  An extra reading, decided before these parts ran: the final checkpoint stays the scored one
+  (`eval`); each seed's validation-best agent is scored on the same held-out routes."""
+  scored = evaluate_run(
+    run_dir, config, protocol, ("final", "val_best") if config.val_every else ("final",)
+  )
+  if not config.val_every:
+    return scored["final"], None
+  meta, _ = read_val_best(run_dir)
+  return scored["final"], {**meta, "eval": scored["val_best"]}
+
+
+def _log_scores(log, part: Part, payload: dict) -> None:
+  def rmse(seeds):
+    return ", ".join(f"{s['summary']['rmse_mean']:.3f}" for s in seeds)
+
+  val_best = payload.get("val_best")
+  log(
+    f"part {part.name}: {payload['trained']['episodes_per_seed']:.0f} episodes/seed in "
+    f"{payload['trained']['train_s']:.0f} s, RMSE "
+    + rmse(payload["eval"])
+    + ("" if val_best is None else "; validation-best " + rmse(val_best["eval"]))
+    + ("" if payload["complete"] else " (incomplete: --redo-incomplete trains it again)")
+  )
+
+
+def run_part(
+  protocol: dict, part: Part, out: Path, runs_dir: Path, time_limit: float | None = None, log=print
+) -> dict:
+  """Trains and scores one part; writes OUT/parts/<part>.json and returns its payload."""
+  config = make_config(protocol, part)
+  run_dir = runs_dir / protocol["name"] / part.name
+  result, train_s = _train(config, part, run_dir, time_limit, log)
+  episodes_per_seed = result["episodes"] / config.num_seeds
+  stopped = result["perf"].get("stopped_by")
+  complete = stopped is None and episodes_per_seed >= protocol["episodes"] - 1e-9
+  start = time.perf_counter()
+  seeds, val_best = _score(run_dir, config, protocol)
+  payload = {
+    "part": part.name,
+    "row": part.row.name,
+    "label": part.row.label,
+    "protocol": protocol["name"],
+    "seeds": list(part.seeds),
+    "complete": bool(complete),
+    "stopped_by": stopped,
+    "budget": {
+      "episodes_per_seed": protocol["episodes"],
+      "stop": "total_episodes",
+      # A seed past the budget keeps its agent while the slowest seed finishes.
+      "agent_kept_at_budget": True,
+    },
+    "trained": {
+      "env_steps_per_seed": result["env_steps"],
+      "episodes_per_seed": episodes_per_seed,
+      "train_s": train_s,
+      "eval_s": time.perf_counter() - start,
+      "perf": result["perf"],
+    },
+    "config": config.to_dict(),
+    "device": jax.devices()[0].device_kind,
+    "backend": jax.default_backend(),
+    "commit": provenance.commit(),
+    "curve": curve_rows(run_dir / "metrics.jsonl", config.num_seeds),
+    "eval": seeds,
+  }
+  if val_best is not None:
+    payload["val_best"] = val_best
+  (out / "parts").mkdir(parents=True, exist_ok=True)
+  evaluate.write_json(out / "parts" / f"{part.name}.json", payload)
+  _log_scores(log, part, payload)
+  return payload
+
+
+def _todo(protocol: dict, only: list[str] | None, extra: bool) -> list[Part]:
+  """The parts named in ``only`` (part or row names; all if None); ValueError on an unknown
+  name."""
+  candidates = parts(protocol, extra)
+  if only:
+    known = {p.name for p in candidates} | {p.row.name for p in candidates}
+    unknown = sorted(set(only) - known)
+    if unknown:
+      also = "" if extra else " (extra rows are off: drop --no-extra)"
+      raise ValueError(f"unknown part(s) {unknown}{also}; valid: {', '.join(sorted(known))}")
+  return [p for p in candidates if only is None or p.name in only or p.row.name in only]
+
+
+def run_table(
+  protocol: dict,
+  out: Path,
+  runs_dir: Path,
+  only: list[str] | None = None,
+  time_limit: float | None = None,
+  redo_incomplete: bool = False,
+  extra: bool = True,
+  log=print,
+) -> list[dict]:
+  """Runs the pending parts (those named in `only`, or all) in order while time is left, then
+  writes the report. Returns the report's rows."""
+  start = time.perf_counter()
+  done = load_parts(out)
+  check_not_stale(protocol, out, done)
+  for part in _todo(protocol, only, extra):
+    if part.name in done and (done[part.name]["complete"] or not redo_incomplete):
+      if only:  # a part the user named: say why nothing ran
+        state = (
+          "done" if done[part.name]["complete"] else "incomplete (--redo-incomplete reruns it)"
+        )
+        log(f"skipped {part.name}: already {state}")
+      continue
+    left = None if time_limit is None else time_limit - (time.perf_counter() - start)
+    if left is not None and left < protocol.get("min_part_s", 60):
+      log(f"{left:.0f} s left: stopping before part {part.name}")
+      break
+    # Keep room for scoring after training.
+    run_part(protocol, part, out, runs_dir, None if left is None else 0.85 * left - 30, log=log)
+  return report(protocol, out, log=log)

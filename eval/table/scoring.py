@@ -1,0 +1,112 @@
+"""Scoring a run's seeds: every seed's agent driving the same routes in one compiled, vmapped
+rollout, and the per-seed results a part records (summary, discounted return, route traces)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from eval import evaluate
+from rsdrl.checkpoint import load_agent
+
+
+def discounted_returns(reward, alive, discounts) -> dict:
+  """{gamma: per-route sum_t gamma^t r_t over the route's steps} from (R, T) traces."""
+  reward = np.where(np.asarray(alive) > 0, np.asarray(reward, np.float64), 0.0)
+  t = np.arange(reward.shape[1])
+  return {g: (reward * float(g) ** t).sum(1) for g in discounts}
+
+
+def rollout_seeds(
+  run_dir: Path, config, env, routes: int, max_steps, which: tuple[str, ...] = ("final",)
+) -> dict[str, dict]:
+  """Every seed's agent of a run driving ``routes`` routes of ``env`` with the per-step traces,
+  for each agent set in ``which`` ("final": the newest checkpoint, "val_best": the
+  validation-best agents): ``{which: host arrays with a leading seed axis}``. One trace and one
+  compile serve every set (the agents differ only in their parameters)."""
+  which = (which,) if isinstance(which, str) else tuple(which)
+  if not which:
+    raise ValueError('rollout_seeds needs at least one agent set ("final", "val_best")')
+  loaded = {w: [load_agent(run_dir, env, i, w) for i in range(config.num_seeds)] for w in which}
+  agent, first, _ = loaded[which[0]][0]
+  # Each load builds its own template, whose static fields need not compare equal: stack the
+  # leaves into the first seed's structure, the same for every set (so one trace serves all).
+  treedef = jax.tree.structure(first)
+  states = {
+    w: jax.tree.unflatten(
+      treedef, [jax.numpy.stack(x) for x in zip(*(jax.tree.leaves(s) for _, s, _ in seeds))]
+    )
+    for w, seeds in loaded.items()
+  }
+  key = jax.random.PRNGKey(0)
+  policy = lambda obs, state: agent.act(state, obs, key, deterministic=True)  # noqa: E731
+  rollout = jax.jit(jax.vmap(evaluate.make_rollout(env, policy, routes, max_steps, trace=True)))
+  return {w: jax.device_get(rollout(s)) for w, s in states.items()}
+
+
+def seed_slice(per_seed: dict, i: int) -> dict:
+  """Seed ``i``'s arrays of a ``rollout_seeds`` result."""
+  return {k: np.asarray(v[i]) for k, v in per_seed.items()}
+
+
+def evaluate_run(
+  run_dir: Path, config, protocol: dict, which: tuple[str, ...] = ("final",)
+) -> dict[str, list[dict]]:
+  """Scores every seed of a run's final checkpoint and / or its validation-best agents (the
+  sets in ``which``) on the held-out routes (one compile): ``{which: per-seed results}``."""
+  env = evaluate.held_out_env(config)
+  per_set = rollout_seeds(
+    run_dir, config, env, protocol["eval"]["routes"], protocol["eval"]["max_steps"], which
+  )
+  return {w: seed_results(per_seed, config) for w, per_seed in per_set.items()}
+
+
+def seed_results(per_seed: dict, config) -> list[dict]:
+  """Per-seed summaries, discounted returns and best / worst route traces of a rollout."""
+  results = []
+  for i in range(config.num_seeds):
+    per_route = seed_slice(per_seed, i)
+    best, worst = best_and_worst(per_route)
+    scalars = {k: v.tolist() for k, v in per_route.items() if v.ndim == 1}
+    # The objective the agent was trained for, beside the undiscounted return the summary has
+    # (eval/table/speed_trade.py): the mean over the routes of sum_t gamma^t r_t.
+    discounted = discounted_returns(per_route["reward"], per_route["alive"], (config.discount,))[
+      config.discount
+    ]
+    results.append(
+      {
+        "seed_index": i,
+        "summary": evaluate.summarize(per_route),
+        "discounted_return": {"discount": config.discount, "mean": float(discounted.mean())},
+        "per_route": scalars,
+        "best": route_trace(per_route, best),
+        "worst": route_trace(per_route, worst),
+      }
+    )
+  return results
+
+
+def best_and_worst(per_route: dict) -> tuple[int, int]:
+  """Best: lowest RMSE among completed routes (any if none); worst: a failed route if any
+  (highest RMSE among them), else the highest RMSE."""
+  rmse = np.asarray(per_route["rmse"], np.float64)
+  goal = np.asarray(per_route["goal_reached"]) > 0.5
+  ok = np.flatnonzero(goal) if goal.any() else np.arange(rmse.size)
+  bad = np.flatnonzero(~goal) if (~goal).any() else np.arange(rmse.size)
+  return int(ok[np.argmin(rmse[ok])]), int(bad[np.argmax(rmse[bad])])
+
+
+def route_trace(per_route: dict, i: int, stride: int = 1) -> dict:
+  """Route ``i``'s driven path over its ideal route, with its RMSE and whether it reached the
+  goal (the report's path plots)."""
+  alive = np.asarray(per_route["alive"][i]) > 0
+  path = np.asarray(per_route["position"][i])[alive][::stride]
+  return {
+    "route": int(i),
+    "rmse": float(per_route["rmse"][i]),
+    "goal_reached": bool(per_route["goal_reached"][i] > 0.5),
+    "path": np.round(path, 3).tolist(),
+    "ideal": np.round(np.asarray(per_route["route_xy"][i]), 3).tolist(),
+  }
