@@ -83,16 +83,16 @@ table: $(STAMP)  ## Table I under the paper protocol, in parts -> docs/results/t
 	  $(foreach p,$(PART),--part $(p)) $(if $(TIME_LIMIT),--time-limit $(TIME_LIMIT))
 
 bench-env: $(STAMP)  ## env steps/s (physics, sensor, fusion) at several batch sizes -> docs/results/bench_env_<backend>.json
-	$(PY) -m eval.bench_env
+	$(PY) -m eval.bench.env
 
 bench: $(STAMP)  ## learner grad steps/s per variant and batch, full loop, memory -> docs/results/bench_<backend>.json (BENCH_ARGS="--tiny ...")
 	$(PY) -m eval.bench $(BENCH_ARGS)
 
 bench-gpu: $(STAMP)  ## the pending GPU parts of the learner / env measurements, each one JSON -> docs/results/ (TIME_LIMIT=s)
-	$(PY) -m eval.bench_plan $(if $(TIME_LIMIT),--time-limit $(TIME_LIMIT)) $(foreach p,$(PART),--part $(p))
+	$(PY) -m eval.bench.plan $(if $(TIME_LIMIT),--time-limit $(TIME_LIMIT)) $(foreach p,$(PART),--part $(p))
 
 bench-plots: $(STAMP)  ## throughput against envs and batch size, from the committed bench JSONs -> docs/results/bench_*_scaling.png
-	$(PY) -m eval.bench_plots
+	$(PY) -m eval.bench.plots
 
 frames: $(STAMP)  ## write camera frames to docs/frames/*.png
 	$(PY) -m eval.frames

@@ -1,11 +1,13 @@
 """``python -m eval.bench --tiny``: the JSON's schema (never a speed)."""
 
+import importlib.util
 import json
 import os
 
 import pytest
 
-from eval import bench
+from eval.bench import __main__ as bench
+from eval.bench import common, learner, time_to_agent, vs_brax
 
 
 def test_bench_tiny_writes_the_schema(tmp_path):
@@ -64,7 +66,7 @@ def test_bench_tiny_writes_the_schema(tmp_path):
 def test_trace_summary_against_hand_values():
   """Two calls' kernels on one GPU stream (one overlap), a derived XLA Ops line that repeats
   them and must not count twice, and a host thread that is not the device."""
-  from eval.profile import summarize_trace
+  from eval.bench.profile import summarize_trace
 
   meta = [
     {"ph": "M", "pid": 1, "name": "process_name", "args": {"name": "/device:GPU:0"}},
@@ -112,7 +114,7 @@ def test_trace_summary_against_hand_values():
 def test_trace_summary_on_a_cpu_counts_innermost_thunks():
   """On a CPU the thunks of a `while` loop nest in the loop's event: only the innermost count,
   on every thread but the Python one (jax 0.10 runs thunks on the PjRt client's thread)."""
-  from eval.profile import summarize_trace
+  from eval.bench.profile import summarize_trace
 
   meta = [
     {"ph": "M", "pid": 5, "name": "process_name", "args": {"name": "/host:CPU"}},
@@ -151,7 +153,7 @@ def test_trace_summary_on_a_cpu_counts_innermost_thunks():
 def test_profile_flag_keeps_command_buffers(monkeypatch):
   from jax._src import xla_bridge
 
-  from eval import profile
+  from eval.bench import profile
 
   monkeypatch.delenv("XLA_FLAGS", raising=False)
   monkeypatch.setattr(xla_bridge, "backends_are_initialized", lambda: False)
@@ -218,7 +220,7 @@ def test_bench_tiny_side_by_side_schema(tmp_path, monkeypatch):
     }
 
   def fake_ours(config):
-    settings = bench._side_by_side_settings(bench.parse_args(["--tiny"]))
+    settings = vs_brax.side_by_side_settings(bench.parse_args(["--tiny"]))
     out = record("ours", settings, 2 * settings["num_envs"])
     out["config"] = config.to_dict()
     return out, lambda obs: jnp.zeros((obs.shape[0], 2)).at[:, 0].set(0.2)
@@ -231,8 +233,8 @@ def test_bench_tiny_side_by_side_schema(tmp_path, monkeypatch):
     out["kwargs"] = {"num_envs": settings["num_envs"]}
     return out, make_policy, None
 
-  monkeypatch.setattr(bench, "_ours", fake_ours)
-  monkeypatch.setattr(bench, "_brax", fake_brax)
+  monkeypatch.setattr(common, "run_ours", fake_ours)
+  monkeypatch.setattr(vs_brax, "run_brax", fake_brax)
   path = tmp_path / "bench.json"
   out = bench.main(["--tiny", "--brax-sac", "--sections", "brax_sac", "--out", str(path)])
   data = json.loads(path.read_text())
@@ -264,7 +266,7 @@ def test_bench_tiny_side_by_side_with_brax_sac(tmp_path):
 def test_bench_plan_runs_pending_parts_once(tmp_path, monkeypatch, capsys):
   """`make bench-gpu`: a part whose JSON exists is skipped; a failed part stays pending; a part
   that does not fit the time left is not started."""
-  from eval import bench_plan
+  from eval.bench import plan as bench_plan
 
   tiny = ["--tiny", "--sections", "memory", "--algos", "sac", "--obs", "sensor"]
   monkeypatch.setattr(bench_plan, "RESULTS", tmp_path / "none")
@@ -325,7 +327,7 @@ def test_bench_failure_keeps_the_previous_json(tmp_path, monkeypatch):
       raise RuntimeError("device lost")
     return {"ms_per_update": 1.0, "grad_steps_per_s": 1e3, "flops": None, "floor_ms": None}
 
-  monkeypatch.setattr(bench, "bench_update", one_case)
+  monkeypatch.setattr(learner, "bench_update", one_case)
   argv = ["--tiny", "--sections", "updates", "--obs", "sensor", "--algos", "sac"]
   with pytest.raises(RuntimeError, match="device lost"):
     bench.main(argv + ["--variants", "baseline", "fast", "--out", str(path)])
@@ -337,21 +339,23 @@ def test_bench_failure_keeps_the_previous_json(tmp_path, monkeypatch):
 def test_time_to_agent_config_later_keys_win():
   """The protocol (for the obs), then the learner variant, then --tta-set."""
   args = bench.parse_args(["--tta-variant", "fast", "--tta-obs", "fusion"])
-  config = bench.time_to_agent_config(args)
+  config = time_to_agent.time_to_agent_config(args)
   assert (config.obs, config.num_envs, config.learning_rate) == ("fusion", 32, 1e-3)
   assert config.compute_dtype == "bfloat16" and config.reuse_critic_features
   args.tta_set = ["compute_dtype=float32", "obs=image", "env.image_height=32"]
-  config = bench.time_to_agent_config(args)
+  config = time_to_agent.time_to_agent_config(args)
   assert (config.obs, config.compute_dtype) == ("image", "float32")
   assert dict(config.env_overrides)["image_height"] == 32
   args = bench.parse_args(
     ["--tta-protocol", "paper", "--tta-variant", "baseline", "--tta-obs", "fusion"]
   )
-  assert bench.time_to_agent_config(args).compute_dtype == "bfloat16"  # the protocol's, per obs
+  assert (
+    time_to_agent.time_to_agent_config(args).compute_dtype == "bfloat16"
+  )  # the protocol's, per obs
 
 
 def test_bench_plots_from_json(tmp_path, capsys):
-  from eval import bench_plots
+  from eval.bench import plots as bench_plots
 
   env = tmp_path / "bench_env_x.json"
   env.write_text(
@@ -366,8 +370,8 @@ def test_bench_plots_from_json(tmp_path, capsys):
       }
     )
   )
-  learner = tmp_path / "bench_x.json"
-  learner.write_text(
+  learner_json = tmp_path / "bench_x.json"
+  learner_json.write_text(
     json.dumps(
       {
         "machine": {"device": "cpu"},
@@ -379,7 +383,7 @@ def test_bench_plots_from_json(tmp_path, capsys):
     )
   )
   assert bench_plots.env_series([env])["cpu"]["fusion [bench_env_x]"] == [(16, 16e3), (64, 64e3)]
-  args = ["--env", str(env), "--learner", str(learner), "--out-dir", str(tmp_path)]
+  args = ["--env", str(env), "--learner", str(learner_json), "--out-dir", str(tmp_path)]
   assert bench_plots.main(args) == 0
   for name in ("bench_env_scaling.png", "bench_learner_scaling.png"):
     assert (tmp_path / name).read_bytes()[:4] == b"\x89PNG"
@@ -390,9 +394,10 @@ def test_bench_plots_from_json(tmp_path, capsys):
 
 def test_bench_plan_parts_parse(tmp_path):
   """Every `make bench-gpu` part of eval.bench is a command its parser accepts (no compile)."""
-  from eval import bench_plan
+  from eval.bench import plan as bench_plan
 
   for name, (file, module, argv, _) in bench_plan.PARTS.items():
+    assert importlib.util.find_spec(module) is not None, (name, module)
     if module == "eval.bench":
       args = bench.parse_args(argv + ["--out", str(tmp_path / file)])
       assert args.out.endswith(file), name

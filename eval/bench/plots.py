@@ -1,7 +1,7 @@
 """Where throughput saturates: plots from the committed benchmark JSONs.
 
-    python -m eval.bench_plots                    # every docs/results/bench_*.json -> docs/results/
-    python -m eval.bench_plots --env A.json --learner B.json --out-dir DIR
+    python -m eval.bench.plots                    # every docs/results/bench_*.json -> docs/results/
+    python -m eval.bench.plots --env A.json --learner B.json --out-dir DIR
 
 Two figures:
   bench_env_scaling.png      env steps/s against the number of envs, one panel per device,
@@ -19,7 +19,7 @@ import json
 from collections import defaultdict
 from pathlib import Path
 
-RESULTS = Path(__file__).resolve().parent.parent / "docs" / "results"
+from eval.provenance import RESULTS
 
 
 def _device(data: dict) -> str:
@@ -28,7 +28,7 @@ def _device(data: dict) -> str:
 
 
 def env_series(paths) -> dict:
-  """device -> label -> sorted [(envs, env steps/s)] from eval.bench_env JSONs."""
+  """device -> label -> sorted [(envs, env steps/s)] from eval.bench.env JSONs."""
   out = defaultdict(lambda: defaultdict(list))
   for path in paths:
     data = json.loads(Path(path).read_text())
@@ -60,7 +60,7 @@ def _plot(ax, series: dict, transform=lambda x, y: y):
 
 
 def plot(env_paths, learner_paths, out_dir: Path) -> list[Path]:
-  import matplotlib
+  import matplotlib  # here, not at the top: heavy, and only the figures need it
 
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
@@ -100,8 +100,8 @@ def plot(env_paths, learner_paths, out_dir: Path) -> list[Path]:
 
 
 def main(argv=None) -> int:
-  p = argparse.ArgumentParser(prog="python -m eval.bench_plots", description=__doc__)
-  p.add_argument("--env", nargs="*", default=None, help="eval.bench_env JSONs")
+  p = argparse.ArgumentParser(prog="python -m eval.bench.plots", description=__doc__)
+  p.add_argument("--env", nargs="*", default=None, help="eval.bench.env JSONs")
   p.add_argument("--learner", nargs="*", default=None, help="eval.bench JSONs")
   p.add_argument("--out-dir", default=str(RESULTS))
   args = p.parse_args(argv)

@@ -1,18 +1,16 @@
-"""The GPU measurements of the learner and env issue, as parts that a short GPU command can finish.
+"""The GPU measurements of the learner and the env, as parts of a few minutes each.
 
-    python -m eval.bench_plan --list                    # the parts, their JSON and status
-    python -m eval.bench_plan --time-limit 540          # run pending parts that fit, in order
-    python -m eval.bench_plan --part time_to_agent      # one part
-    python -m eval.bench_plan --out $OUT                # write the JSONs under $OUT instead
+    python -m eval.bench.plan --list                    # the parts, their JSON and status
+    python -m eval.bench.plan --time-limit 540          # run pending parts that fit, in order
+    python -m eval.bench.plan --part time_to_agent      # one part
+    python -m eval.bench.plan --out DIR                 # write the JSONs under DIR instead
 
-Each part is one `eval.bench` / `eval.bench_env` command writing one JSON under
+Each part is one `eval.bench` / `eval.bench.env` command writing one JSON under
 `docs/results/` (or `--out`). A part whose JSON exists (under `--out` or `docs/results/`) is
-done and skipped, so the set builds up over several GPU commands; a part runs only if its
-estimated time fits what is left of `--time-limit`, and is killed at that estimate x 1.5 so
-that the parts after it still run. A part writes `<name>.partial.json`, which becomes the
-part's JSON only when the part exits 0: a failed or killed part (even one killed from outside,
-with the whole command) stays pending, what it measured kept in the partial file. Exit status
-1 when a part failed. `make bench-gpu` runs it.
+done and skipped, so the set builds up over several runs; a part runs only if its estimated
+time fits what is left of `--time-limit`, and is killed at that estimate x 1.5 so that the
+parts after it still run. A part's `<name>.partial.json` becomes its JSON only when it exits
+0: a failed or killed part stays pending. Exit status 1 when a part failed.
 """
 
 from __future__ import annotations
@@ -28,9 +26,9 @@ from eval.provenance import RESULTS
 
 # name: (JSON file, module, arguments, estimated seconds on one H100 / H200, compile included)
 PARTS = {
-  # Where the update's time goes (eval/profile.py): a jax.profiler trace of 10 SAC fusion
+  # Where the update's time goes (eval/bench/profile.py): a jax.profiler trace of 10 SAC fusion
   # updates (64x64 RGB-D, batch 512) in float32, with the `fast` learner and with `fast_flat`.
-  # eval.bench keeps XLA's command buffers on while it traces (eval.profile.keep_command_buffers).
+  # eval.bench keeps XLA's command buffers on while it traces (profile.keep_command_buffers).
   "profile": (
     "bench_gpu_profile.json",
     "eval.bench",
@@ -42,7 +40,7 @@ PARTS = {
   # the fusion step with three obstacles (where the closed-form box casts' cost shows).
   "env_profile": (
     "bench_env_gpu_profile.json",
-    "eval.bench_env",
+    "eval.bench.env",
     ["--batch", "16384", "--steps", "50", "--cases", "physics", "fusion", "fusion_obstacles"]
     + ["--profile", "1"],
     110,
@@ -55,7 +53,7 @@ PARTS = {
   ),
   "env_obstacles": (
     "bench_env_gpu_obstacles.json",
-    "eval.bench_env",
+    "eval.bench.env",
     ["--batch", "16384", "--steps", "50"]
     + ["--cases", "physics", "fusion", "fusion_obstacles", "fusion_obstacles_mjx_ray"],
     90,
@@ -64,7 +62,7 @@ PARTS = {
   # step, apart from the three boxes' contacts (x_physics_obstacles in the JSON).
   "env_obstacles_physics": (
     "bench_env_gpu_obstacles_physics.json",
-    "eval.bench_env",
+    "eval.bench.env",
     ["--batch", "16384", "--steps", "50"]
     + ["--cases", "physics", "physics_obstacles", "fusion", "fusion_obstacles"],
     100,
@@ -105,7 +103,7 @@ def done(name: str, out: Path) -> Path | None:
 
 def main(argv=None) -> int:
   p = argparse.ArgumentParser(
-    prog="python -m eval.bench_plan",
+    prog="python -m eval.bench.plan",
     description=__doc__,
     formatter_class=argparse.RawDescriptionHelpFormatter,
   )

@@ -10,7 +10,7 @@ number of kernels, and the kernels grouped by kind (convolution, matrix product,
 and by name, largest first.
 
     python -m eval.bench --sections updates --profile 10 ...   # a `profile` per update case
-    python -m eval.bench_env --cases physics fusion --profile 1 ...   # per vectorised env step
+    python -m eval.bench.env --cases physics fusion --profile 1 ...   # per vectorised env step
 
 Tracing slows what it traces (every kernel is an event; on a CPU, where XLA runs thousands of
 small thunks per env step, by several times), so the trace's own wall clock is not the timing:
@@ -19,7 +19,9 @@ compare its busy and gap shares, and read speed from the untraced timing beside 
 
 from __future__ import annotations
 
+import argparse
 import collections
+import contextlib
 import glob
 import gzip
 import json
@@ -52,9 +54,7 @@ def keep_command_buffers(argv) -> bool:
   and jax's backends are not yet up (XLA reads its flags then). True if it takes effect.
 
   It reads `--profile` alone (the benches' own parsers need the backend for their defaults)."""
-  import argparse
-
-  from jax._src import xla_bridge
+  from jax._src import xla_bridge  # jax internals: imported only where a bench asks for a profile
 
   only = argparse.ArgumentParser(add_help=False)
   only.add_argument("--profile", type=int, default=0)
@@ -199,12 +199,10 @@ def read_trace(folder: str) -> list[dict]:
 def _reset_profiler() -> None:
   """After a failed trace: stop it, and clear jax's state if its stop failed half-way, so that
   the next case's trace can start (else every later case reads "already started")."""
-  import contextlib
-
   with contextlib.suppress(Exception):  # nothing was running, or it cannot stop: reset below
     jax.profiler.stop_trace()
   with contextlib.suppress(Exception):  # another jax: nothing more to do
-    from jax._src import profiler as _profiler
+    from jax._src import profiler as _profiler  # jax internals, only after a failed trace
 
     _profiler._profile_state.reset()
 

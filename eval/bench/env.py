@@ -1,6 +1,6 @@
 """Env throughput benchmark: env steps per second for physics only, obs="sensor" and obs="fusion".
 
-    python -m eval.bench_env [--batch 64 256] [--steps 20] [--cases fusion fusion_obstacles ...]
+    python -m eval.bench.env [--batch 64 256] [--steps 20] [--cases fusion fusion_obstacles ...]
                              [--profile N] [--out docs/results | --out docs/results/NAME.json]
 
 Each case jits a `lax.scan` of `--steps` vectorised env steps (auto-reset on, as in training)
@@ -33,7 +33,8 @@ import jax.numpy as jnp
 
 import envs
 from eval import provenance
-from eval.bench import machine_info
+from eval.bench.common import machine_info
+from eval.bench.profile import keep_command_buffers, profile_calls
 from rsdrl import trainer as train
 
 
@@ -136,8 +137,6 @@ def bench_case(case: str, batch: int, steps: int, size: int, profile: int = 0) -
     arg = state
   prof = None
   if profile:
-    from eval.profile import profile_calls
-
     # Per env step of the scan: `calls` units are calls x steps vectorised steps of `batch` envs.
     prof = profile_calls(lambda: run(arg), profile, units_per_call=steps, unit="env step")
   return {
@@ -155,12 +154,9 @@ def bench_case(case: str, batch: int, steps: int, size: int, profile: int = 0) -
   }
 
 
-def main(argv=None):
-  from eval.profile import keep_command_buffers
-
-  keep_command_buffers(sys.argv[1:] if argv is None else argv)  # before jax's backend is up
+def _parse_args(argv):
   parser = argparse.ArgumentParser(
-    prog="python -m eval.bench_env",
+    prog="python -m eval.bench.env",
     description=__doc__,
     formatter_class=argparse.RawDescriptionHelpFormatter,
   )
@@ -207,6 +203,30 @@ def main(argv=None):
   target = args.out if args.out.endswith(".json") else os.path.join(args.out, "bench_env.json")
   if problem := provenance.output_problem(target):
     parser.error(f"--out {args.out}: {problem}")
+  return args
+
+
+def _relative_to_physics(results: list[dict], device: str) -> None:
+  """Each case's cost against "physics" at the same batch (``x_physics``), the obstacle cases
+  also against their own env's physics (three more boxes in contact), so that the camera's
+  share of their cost can be told from the physics'; printed when "physics" ran."""
+  physics = {r["batch"]: r["seconds"] for r in results if r["case"] == "physics"}
+  own = {r["batch"]: r["seconds"] for r in results if r["case"] == "physics_obstacles"}
+  for r in results:
+    r["x_physics"] = r["seconds"] / physics[r["batch"]] if r["batch"] in physics else None
+    if _CASES[r["case"]][0] == "CarTrackObstacles" and r["batch"] in own:
+      r["x_physics_obstacles"] = r["seconds"] / own[r["batch"]]
+  if physics:
+    print(f"\ncost relative to physics at the same batch [{device}]")
+    for r in results:
+      also = r.get("x_physics_obstacles")
+      own_text = f"  ({also:.2f}x CarTrackObstacles' physics)" if also else ""
+      print(f"{r['case']:24s} batch {r['batch']:6d}: {r['x_physics']:6.2f}x{own_text}")
+
+
+def main(argv=None):
+  keep_command_buffers(sys.argv[1:] if argv is None else argv)  # before jax's backend is up
+  args = _parse_args(argv)
   info = machine_info()
   results = []
   for batch in args.batch:
@@ -218,20 +238,7 @@ def main(argv=None):
         f"({r['seconds'] * 1e3 / args.steps:.2f} ms per step)",
         flush=True,
       )
-  physics = {r["batch"]: r["seconds"] for r in results if r["case"] == "physics"}
-  # The obstacle cases also against their own env's physics (three more boxes in contact), so
-  # that the camera's share of their cost can be told from the physics'.
-  own = {r["batch"]: r["seconds"] for r in results if r["case"] == "physics_obstacles"}
-  for r in results:
-    r["x_physics"] = r["seconds"] / physics[r["batch"]] if r["batch"] in physics else None
-    if _CASES[r["case"]][0] == "CarTrackObstacles" and r["batch"] in own:
-      r["x_physics_obstacles"] = r["seconds"] / own[r["batch"]]
-  if physics:
-    print(f"\ncost relative to physics at the same batch [{info['device']}]")
-    for r in results:
-      also = r.get("x_physics_obstacles")
-      own_text = f"  ({also:.2f}x CarTrackObstacles' physics)" if also else ""
-      print(f"{r['case']:24s} batch {r['batch']:6d}: {r['x_physics']:6.2f}x{own_text}")
+  _relative_to_physics(results, info["device"])
   if args.out.endswith(".json"):
     path = args.out
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
