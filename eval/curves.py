@@ -7,17 +7,30 @@ python -m eval.curves --diagnostics --run runs/A ...   # SAC's temperature, entr
 A run folder's label is its name; `--metrics` files take their labels from `--label`, in order.
 
 `plot_episode_curves` draws the paper's figure (smoothed return per episode against episodes,
-one line per configuration with a band over seeds) for `eval.table`.
+one line per configuration with a band over seeds) for Table I (`eval.table`).
 """
 
 from __future__ import annotations
 
+import argparse
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
 
 from eval.provenance import RESULTS, output_problem
+
+
+def pyplot():
+  """matplotlib's pyplot on the Agg backend. Imported on first use, not at the top: matplotlib
+  is heavy, and only the figures need it."""
+  import matplotlib
+
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+
+  return plt
 
 
 def _is_number(row: dict, key: str) -> bool:
@@ -90,10 +103,7 @@ def plot_episode_curves(series: dict, out: Path, budget: int, points: int = 200)
   series: label -> list of runs (parts), each {"episodes": (E, C), "returns": (E, C),
   "seeds": S}, one column per seed (C = S), or C = 1 where the loop logged the seed mean only
   (then the band is over runs, not seeds)."""
-  import matplotlib
-
-  matplotlib.use("Agg")
-  import matplotlib.pyplot as plt
+  plt = pyplot()
 
   grid = np.linspace(0.0, float(budget), points)
   fig, ax = plt.subplots(figsize=(7, 4.2))
@@ -147,10 +157,7 @@ def plot_metric_panels(series: dict, keys, out: Path, x_key: str = "env_steps") 
   eval/episode_length) each key is drawn against that metric instead, its points joined in
   training order from an open marker (the first) to a filled one (the last): where a row moves
   along the x axis as it trains, the panel compares rows at equal x."""
-  import matplotlib
-
-  matplotlib.use("Agg")
-  import matplotlib.pyplot as plt
+  plt = pyplot()
 
   cols = min(len(keys), 3)
   rows_n = -(-len(keys) // cols)
@@ -183,9 +190,6 @@ def plot_metric_panels(series: dict, keys, out: Path, x_key: str = "env_steps") 
 
 
 def main(argv=None) -> int:
-  import argparse
-  import sys
-
   p = argparse.ArgumentParser(prog="python -m eval.curves", description=__doc__)
   p.add_argument("--run", action="append", default=[], help="run folder (repeatable)")
   p.add_argument("--metrics", action="append", default=[], help="a metrics.jsonl (repeatable)")

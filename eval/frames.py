@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
+from eval.curves import pyplot
 
 
 def upscale(image: np.ndarray, factor: int) -> np.ndarray:
@@ -34,11 +35,7 @@ def main(argv=None):
   parser.add_argument("--steps", type=int, nargs="+", default=[0, 150])
   parser.add_argument("--routes", type=int, default=3)
   args = parser.parse_args(argv)
-  import matplotlib
-
-  matplotlib.use("Agg")
-  import matplotlib.pyplot as plt
-
+  plt = pyplot()
   env = envs.load(
     args.env,
     config_overrides={

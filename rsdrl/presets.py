@@ -42,7 +42,7 @@ MAX_CHUNK_STEPS = 10
 # algo and obs. "config": keys of Config; "env": env keys (env_overrides). `protocol_base`
 # turns one into a Config; an explicit --set still wins over it.
 PROTOCOLS: dict[str, dict] = {
-  # The paper's Table I protocol (eval/table.py runs it): Adam 1e-4, a 1e6 buffer, Alg. 1 with
+  # The paper's Table I protocol (eval/table/ runs it): Adam 1e-4, a 1e6 buffer, Alg. 1 with
   # a fixed temperature, the same gradient steps per env step for all rows; the tracking
   # sensor's present state only (no look-ahead), the RGB front camera, randomised weather over
   # the 64 training layouts (the held-out evaluation uses the default weather).
@@ -50,27 +50,13 @@ PROTOCOLS: dict[str, dict] = {
     "config": {
       "learning_rate": 1e-4,
       "replay_capacity": 1_000_000,
-      # Fixed alpha = 1.0, picked by a sweep under this protocol on the TRAINING layouts
-      # (docs/results/alpha_sweep_paper_cpu.json: 0.2, 0.5, 1.0, learned; one seed each):
-      # 1.0 had the lowest RMSE (0.144 m against 0.204 m at 0.2), the highest return and the
-      # smallest critic loss; at 0.2 the policy entropy collapsed to -3. (An earlier sweep in the
-      # cpu-quick regime, lr 1e-3 and 60k steps, had picked 0.2: alpha_sweep_cpu.json.)
+      # Fixed alpha = 1.0: the lowest RMSE on the training layouts of a sweep under this
+      # protocol (0.2, 0.5, 1.0, learned; docs/perf_notes.md, "The Table I protocol's settings").
       "learn_alpha": False,
       "init_alpha": 1.0,
-      # One gradient step per 32 transitions (64 envs, 2 updates per vectorised step), for
-      # every row. It was one per 8 (64 envs x 8): the sensor rows ran so
-      # (docs/results/table1_u8/), but one seed of an image row is then about 265k conv
-      # updates, and the 32x32 bf16 SAC fusion update measured 2.6 ms at batch 256 on an H100
-      # (docs/results/bench_gpu_sac_32px_protocol.json): 690 s of updates alone, more than
-      # one 10-minute GPU command, and a part cannot resume in a later command (its 1e6
-      # buffer does not travel). At one per 32 a seed is about 66k updates (about 3 min).
-      # SAC fusion reached every held-out goal from 7.3k updates in the time-to-agent bench
-      # (docs/results/bench_gpu_time_to_agent.json), so 66k is not starved.
-      # 256 envs x 8 updates (the same one per 32) since commit 3cd5745: at 64 x 2, one seed
-      # of SAC fusion ran 2,290 env steps/s on an H100 (two parts side by side) and stopped at
-      # 1.05M of its ~2.1M env steps in 460 s. At 64 envs the MJX step is latency-bound (the
-      # H200 steps 16,384 envs in 10.5 ms), so 4x the envs per vectorised step cost about the
-      # same per step, and the loop's time goes to the updates.
+      # One gradient step per 32 transitions for every row, as 256 envs x 8 updates per
+      # vectorised step: about 66k updates per seed, and a one-seed image part takes about
+      # 6 minutes on one H100 (docs/perf_notes.md, "The Table I protocol's settings").
       "num_envs": 256,
       "updates_per_step": 8,
       "batch_size": 256,
@@ -81,9 +67,8 @@ PROTOCOLS: dict[str, dict] = {
     "env": {
       "sensor": "route",
       "camera_depth": False,
-      # 32x32: about 4x fewer conv FLOPs and bytes than 64x64 (docs/perf_notes.md), so that
-      # one seed of an image row fits one 10-minute GPU command. Sensor rows render no image,
-      # so this changes nothing for them.
+      # 32x32: about 4x fewer conv FLOPs and bytes than 64x64 (docs/perf_notes.md). Sensor
+      # rows render no image, so this changes nothing for them.
       "image_height": 32,
       "image_width": 32,
       "randomize_weather": True,

@@ -19,6 +19,7 @@ import json
 from collections import defaultdict
 from pathlib import Path
 
+from eval.curves import pyplot
 from eval.provenance import RESULTS
 
 
@@ -60,10 +61,7 @@ def _plot(ax, series: dict, transform=lambda x, y: y):
 
 
 def plot(env_paths, learner_paths, out_dir: Path) -> list[Path]:
-  import matplotlib  # here, not at the top: heavy, and only the figures need it
-
-  matplotlib.use("Agg")
-  import matplotlib.pyplot as plt
+  plt = pyplot()
 
   written = []
   out_dir.mkdir(parents=True, exist_ok=True)

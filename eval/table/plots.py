@@ -10,17 +10,6 @@ import numpy as np
 from eval import curves
 
 
-def _pyplot():
-  """matplotlib's pyplot on the Agg backend (imported here: matplotlib is heavy and only the
-  report's figures need it)."""
-  import matplotlib
-
-  matplotlib.use("Agg")
-  import matplotlib.pyplot as plt
-
-  return plt
-
-
 def plot_rewards(rows: list[dict], done: dict[str, dict], path: Path, budget: int) -> None:
   """Smoothed return per episode against episodes (0..budget) of the main rows, seed bands."""
   series = {}
@@ -39,7 +28,7 @@ def plot_rewards(rows: list[dict], done: dict[str, dict], path: Path, budget: in
 
 
 def plot_paths(rows: list[dict], done: dict[str, dict], path: Path) -> None:
-  plt = _pyplot()
+  plt = curves.pyplot()
 
   shown = [r for r in rows if r["seeds"]]
   fig, axes = plt.subplots(
@@ -92,7 +81,7 @@ def plot_speed_error(points: dict[str, list[tuple]], path: Path) -> None:
   route failed): rows scored at different speeds sit at different points of the trade. Left:
   every seed; right: the seeds that drove at least 95% of the routes' length, where fewer steps
   per route means a faster car rather than an earlier crash."""
-  plt = _pyplot()
+  plt = curves.pyplot()
 
   fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
   markers = "osD^v<>Ph*X"
