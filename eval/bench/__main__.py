@@ -36,7 +36,7 @@ SECTIONS = ("updates", "memory", "loop", "brax_sac", "time_to_agent")
 DEFAULT_SECTIONS = ["updates", "memory", "loop"]
 
 # The options: argparse keywords by name (--name-with-dashes). Those without a default of their
-# own take it from TINY_DEFAULTS, GPU_DEFAULTS or CPU_DEFAULTS once the backend is known.
+# own take it from DEFAULTS once the backend is known.
 OPTIONS = {
   "tiny": {"action": "store_true", "help": "tiny CPU sizes (the schema test)"},
   "algos": {"nargs": "+", "choices": ALGOS},
@@ -98,103 +98,44 @@ OPTIONS = {
   "out": {"help": "JSON path, or a folder for its bench_<backend>.json (default docs/results/)"},
 }
 
-# --tiny: the CPU schema test's sizes.
-TINY_DEFAULTS = {
-  "algos": ["sac", "ddpg"],
-  "obs": ["sensor", "fusion"],
-  "batch": [8],
-  "variants": ["baseline", "fast"],
-  "sweep_variants": [],
-  "sweep_batch": [],
-  "image_size": 8,
-  "updates": 2,
-  "buffer_capacity": 64,
-  "memory_capacity": 256,
-  "memory_envs": 4,
-  "loop_variants": [],
-  "loop_obs": ["sensor"],
-  "loop_envs": 4,
-  "loop_steps_per_epoch": 4,
-  "loop_updates_per_step": 1,
-  "loop_batch": 8,
-  "loop_rows": 16,
-  "loop_epochs": 1,
-  "sbs_num_envs": 4,
-  "sbs_batch": 8,
-  "sbs_updates_per_step": 1,
-  "sbs_replay": 256,
-  "sbs_learning_starts": 0,
-  "sbs_steps": 48,
-  "sbs_steps_per_epoch": 12,
-  "sbs_brax_epochs": 1,
-  "sbs_hidden": [8],
-  "sbs_episode_length": 20,
-  "sbs_routes": 2,
-  "tta_obs": "sensor",
-  "tta_variant": "baseline",
+# Defaults of the options left None on the command line: (--tiny, GPU, CPU). --tiny is the CPU
+# schema test's sizes; the side by side (sbs_*) takes the backend's training preset
+# (rsdrl.presets.BACKENDS), sensor obs.
+DEFAULTS = {
+  "algos": (["sac", "ddpg"], ["sac", "ddpg"], ["sac", "ddpg"]),
+  "obs": (["sensor", "fusion"], ["fusion"], ["fusion"]),
+  "batch": ([8], [512], [512]),
+  "variants": (["baseline", "fast"], list(VARIANTS), ["baseline", "fast"]),
+  "sweep_variants": ([], ["baseline", "fast"], ["baseline", "fast"]),
+  "sweep_batch": ([], [256, 1024, 2048], [64]),
+  "image_size": (8, 64, 64),
+  "updates": (2, 30, 3),
+  "buffer_capacity": (64, 100_000, 2_000),
+  "memory_capacity": (256, 1_000_000, 20_000),
+  "memory_envs": (4, 2048, 32),
+  "loop_variants": ([], ["baseline", "fast"], ["baseline", "fast"]),
+  "loop_obs": (["sensor"], ["fusion"], ["sensor"]),
+  "loop_envs": (4, 2048, 32),
+  "loop_steps_per_epoch": (4, 50, 20),
+  "loop_updates_per_step": (1, 8, 4),
+  "loop_batch": (8, 512, 256),
+  "loop_rows": (16, 100, 200),
+  "loop_epochs": (1, 3, 2),
+  "sbs_num_envs": (4, 2048, 32),
+  "sbs_batch": (8, 512, 256),
+  "sbs_updates_per_step": (1, 8, 4),
+  "sbs_replay": (256, 1_000_000, 100_000),
+  "sbs_learning_starts": (0, 100_000, 5_000),
+  "sbs_steps": (48, 5_000_000, 150_000),
+  "sbs_steps_per_epoch": (12, 50, 100),
+  "sbs_brax_epochs": (1, 2, 2),
+  "sbs_hidden": ([8], [256, 256], [256, 256]),
+  "sbs_episode_length": (20, 0, 0),
+  "sbs_routes": (2, 25, 25),
+  "tta_obs": ("sensor", "fusion", "sensor"),
+  "tta_variant": ("baseline", "fast", "baseline"),
 }
 
-GPU_DEFAULTS = {
-  "algos": ["sac", "ddpg"],
-  "obs": ["fusion"],
-  "batch": [512],
-  "variants": list(VARIANTS),
-  "sweep_variants": ["baseline", "fast"],
-  "sweep_batch": [256, 1024, 2048],
-  "image_size": 64,
-  "updates": 30,
-  "buffer_capacity": 100_000,
-  "memory_capacity": 1_000_000,
-  "memory_envs": 2048,
-  "loop_variants": ["baseline", "fast"],
-  "loop_obs": ["fusion"],
-  "loop_envs": 2048,
-  "loop_steps_per_epoch": 50,
-  "loop_updates_per_step": 8,
-  "loop_batch": 512,
-  "loop_rows": 100,
-  "loop_epochs": 3,
-  # The side by side: the backend's training preset (rsdrl.presets.BACKENDS), sensor obs.
-  "sbs_num_envs": 2048,
-  "sbs_batch": 512,
-  "sbs_updates_per_step": 8,
-  "sbs_replay": 1_000_000,
-  "sbs_learning_starts": 100_000,
-  "sbs_steps": 5_000_000,
-  "sbs_steps_per_epoch": 50,
-  "sbs_brax_epochs": 2,
-  "sbs_hidden": [256, 256],
-  "sbs_episode_length": 0,
-  "sbs_routes": 25,
-  "tta_obs": "fusion",
-  "tta_variant": "fast",
-}
-
-CPU_DEFAULTS = {
-  **GPU_DEFAULTS,
-  "variants": ["baseline", "fast"],
-  "sweep_batch": [64],
-  "updates": 3,
-  "buffer_capacity": 2_000,
-  "memory_capacity": 20_000,
-  "memory_envs": 32,
-  "loop_obs": ["sensor"],
-  "loop_envs": 32,
-  "loop_steps_per_epoch": 20,
-  "loop_updates_per_step": 4,
-  "loop_batch": 256,
-  "loop_rows": 200,
-  "loop_epochs": 2,
-  "sbs_num_envs": 32,
-  "sbs_batch": 256,
-  "sbs_updates_per_step": 4,
-  "sbs_replay": 100_000,
-  "sbs_learning_starts": 5_000,
-  "sbs_steps": 150_000,
-  "sbs_steps_per_epoch": 100,
-  "tta_obs": "sensor",
-  "tta_variant": "baseline",
-}
 
 # Options whose 0 means "the default" (none, off); every other number must be at least 1.
 ZERO_OK = ("sbs_episode_length", "sbs_learning_starts", "profile")
@@ -234,13 +175,10 @@ def _check(args, p: argparse.ArgumentParser) -> None:
 def parse_args(argv=None):
   p = build_parser()
   args = p.parse_args(argv)
-  if args.tiny:
-    defaults = TINY_DEFAULTS
-  else:
-    defaults = GPU_DEFAULTS if jax.default_backend() != "cpu" else CPU_DEFAULTS
-  for k, v in defaults.items():
+  column = 0 if args.tiny else 1 if jax.default_backend() != "cpu" else 2
+  for k, values in DEFAULTS.items():
     if getattr(args, k) is None:
-      setattr(args, k, copy.deepcopy(v))
+      setattr(args, k, copy.deepcopy(values[column]))
   if args.sections is None:
     args.sections = list(DEFAULT_SECTIONS)
   if args.brax_sac and "brax_sac" not in args.sections:
