@@ -1,23 +1,13 @@
-"""Env throughput benchmark: env steps per second for physics only, obs="sensor" and obs="fusion".
+"""Env throughput benchmark: env steps per second of the car's physics alone and of full env
+steps (sensor, fusion, obstacles, the camera and its parts), at several batch sizes.
 
     python -m eval.bench.env [--batch 64 256] [--steps 20] [--cases fusion fusion_obstacles ...]
                              [--profile N] [--out docs/results | --out docs/results/NAME.json]
 
-Each case jits a `lax.scan` of `--steps` vectorised env steps (auto-reset on, as in training)
-and times it after a warm-up call. "physics" is the car's MJX step alone (the control period's
-physics substeps, no track logic, no observation; "physics_obstacles" the same on
-CarTrackObstacles, the car and three obstacle boxes); "sensor" and "fusion" are full env steps
-(physics, track projection, reward, termination, auto-reset and the observation, with the
-64x64 RGB-D camera for fusion; "fusion_obstacles" on CarTrackObstacles: three obstacle boxes
-met in closed form, randomised weather with pixel noise; "fusion_obstacles_mjx_ray" the same
-with the boxes cast by mjx.ray, the camera's previous path); "camera" is the render alone, and
-"camera_cast", "camera_mjx_ground", "camera_obstacles", "camera_obstacles_mjx_ray" break it
-down (the ray casts alone, the ground cast with mjx.ray instead of in closed form, with
-obstacles and noise, the same with the boxes cast by mjx.ray; "camera_cast_obstacles" and
-"camera_cast_obstacles_mjx_ray" the casts alone with the three boxes). Each case's cost
-relative to "physics" at the same batch is printed and stored (`x_physics`) when both ran.
-Writes bench_env_<backend>.json in the --out folder (or to --out itself if it ends in .json),
-naming the machine, the device and the commit.
+Each case (`_CASES`) jits a `lax.scan` of `--steps` vectorised env steps (auto-reset on, as in
+training) and times it after a warm-up call; its cost relative to "physics" at the same batch is
+stored as `x_physics`. Writes bench_env_<backend>.json in the --out folder (or --out itself if it
+ends in .json), naming the machine, the device and the commit.
 """
 
 from __future__ import annotations
@@ -48,8 +38,16 @@ def _time(fn, *args, repeats: int = 3) -> float:
   return best
 
 
+# case: (env name, obs, extra overrides). "physics": the car's MJX step alone (the control
+# period's physics substeps: no track logic, no observation), "physics_obstacles" the same on
+# CarTrackObstacles (the car and three obstacle boxes). "sensor", "fusion": full env steps
+# (physics, track projection, reward, termination, auto-reset and the observation; fusion with
+# the 64x64 RGB-D camera). "fusion_obstacles": on CarTrackObstacles, three boxes met in closed
+# form, randomised weather with pixel noise; "*_mjx_ray": the boxes cast by mjx.ray instead.
+# "camera": the render alone; "camera_cast": its ray casts alone; "camera_mjx_ground": the
+# ground cast with mjx.ray instead of in closed form; "camera_obstacles*", "camera_cast_obstacles*":
+# the same with the three boxes and noise.
 _CASES = {
-  # case: (env name, obs, extra overrides)
   "physics": ("CarTrack", "sensor", {}),
   "physics_obstacles": ("CarTrackObstacles", "sensor", {}),
   "sensor": ("CarTrack", "sensor", {}),

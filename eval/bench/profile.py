@@ -1,20 +1,11 @@
 """Where a compiled call's time goes: a `jax.profiler` trace, summarised per unit.
 
-`profile_calls(fn, n)` runs `fn()` n times under `jax.profiler.trace` (its Perfetto JSON, which
-jaxlib writes without TensorBoard) and `summarize_trace` reads the events back: on a GPU the
-kernels on the device's stream lines (CUPTI's activity records), on a CPU the innermost XLA
-thunks of every host thread but Python's. Per unit (a call, or an env step of one) it gives the
-wall clock, the time some kernel was running (the union of the kernel intervals: the device's
-busy time), the gaps between (wall minus busy: launch and dispatch overhead, host work), the
-number of kernels, and the kernels grouped by kind (convolution, matrix product, copy, other)
-and by name, largest first.
-
-    python -m eval.bench --sections updates --profile 10 ...   # a `profile` per update case
-    python -m eval.bench.env --cases physics fusion --profile 1 ...   # per vectorised env step
-
-Tracing slows what it traces (every kernel is an event; on a CPU, where XLA runs thousands of
-small thunks per env step, by several times), so the trace's own wall clock is not the timing:
-compare its busy and gap shares, and read speed from the untraced timing beside it.
+`profile_calls(fn, n)` traces n calls of `fn()` (jaxlib's Perfetto JSON) and `summarize_trace`
+reads the kernels back (a GPU's stream lines; a CPU's innermost XLA thunks): per unit (a call,
+or an env step of one) the wall clock, the device's busy time (the union of the kernels), the
+gaps between, and the kernels by kind and by name. `python -m eval.bench --profile 10` and
+`python -m eval.bench.env --profile 1` use it. Tracing slows what it traces: read speed from the
+untraced timing beside it, and only the busy and gap shares from the trace.
 """
 
 from __future__ import annotations

@@ -1,15 +1,11 @@
 """Why the later agents drive faster and less accurately: the return each agent earns, discounted.
 
-For every seed of a run trained with ``val_every``, its final agent and its validation-best agent
-drive the same routes on the validation layouts (never the held-out ones, which only score).
-Per agent: control steps per route, lateral RMSE, the undiscounted return (the paper's reward
-curve sums it) and the discounted return sum_t gamma^t r_t over each route's steps at several
-discounts, the run's own among them. The learner maximises the discounted return (SAC adds its
-entropy term, which the deterministic policy driven here leaves out). The paper's reward pays
-every control step about the speed [m/s], so a route's undiscounted return is about the
-distance driven over the control step (25 per metre at 0.04 s), nearly the same at any speed,
-while under a discount whose horizon 1 / (1 - gamma) is shorter than a route, arriving sooner
-is worth more than driving closer to the lane centre.
+For every seed of a run trained with ``val_every``, its final and its validation-best agent drive
+the same validation routes: steps per route, lateral RMSE, the undiscounted return and the
+discounted return sum_t gamma^t r_t at several discounts, the run's own among them. The reward
+pays about the speed every step, so the undiscounted return of a route is nearly the same at any
+speed, while under a horizon 1 / (1 - gamma) shorter than a route, arriving sooner is worth more
+than driving closer to the lane centre.
 
     python -m eval.table.speed_trade --run RUN --out docs/results/table1/speed_trade/PART.json
 """
