@@ -102,7 +102,7 @@ OPTIONS = {
 # schema test's sizes; the side by side (sbs_*) takes the backend's training preset
 # (rsdrl.presets.BACKENDS), sensor obs.
 DEFAULTS = {
-  "algos": (["sac", "ddpg"], ["sac", "ddpg"], ["sac", "ddpg"]),
+  "algos": (list(ALGOS), list(ALGOS), list(ALGOS)),
   "obs": (["sensor", "fusion"], ["fusion"], ["fusion"]),
   "batch": ([8], [512], [512]),
   "variants": (["baseline", "fast"], list(VARIANTS), ["baseline", "fast"]),
