@@ -1,25 +1,18 @@
 """Where a compiled call's time goes: a `jax.profiler` trace, summarised per unit.
 
-`profile_calls(fn, n)` runs `fn()` n times under `jax.profiler.trace` (its Perfetto JSON, which
-jaxlib writes without TensorBoard) and `summarize_trace` reads the events back: on a GPU the
-kernels on the device's stream lines (CUPTI's activity records), on a CPU the innermost XLA
-thunks of every host thread but Python's. Per unit (a call, or an env step of one) it gives the
-wall clock, the time some kernel was running (the union of the kernel intervals: the device's
-busy time), the gaps between (wall minus busy: launch and dispatch overhead, host work), the
-number of kernels, and the kernels grouped by kind (convolution, matrix product, copy, other)
-and by name, largest first.
-
-    python -m eval.bench --sections updates --profile 10 ...   # a `profile` per update case
-    python -m eval.bench_env --cases physics fusion --profile 1 ...   # per vectorised env step
-
-Tracing slows what it traces (every kernel is an event; on a CPU, where XLA runs thousands of
-small thunks per env step, by several times), so the trace's own wall clock is not the timing:
-compare its busy and gap shares, and read speed from the untraced timing beside it.
+`profile_calls(fn, n)` traces n calls of `fn()` (jaxlib's Perfetto JSON) and `summarize_trace`
+reads the kernels back (a GPU's stream lines; a CPU's innermost XLA thunks): per unit (a call,
+or an env step of one) the wall clock, the device's busy time (the union of the kernels), the
+gaps between, and the kernels by kind and by name. `python -m eval.bench --profile 10` and
+`python -m eval.bench.env --profile 1` use it. Tracing slows what it traces: read speed from the
+untraced timing beside it, and only the busy and gap shares from the trace.
 """
 
 from __future__ import annotations
 
+import argparse
 import collections
+import contextlib
 import glob
 import gzip
 import json
@@ -52,9 +45,7 @@ def keep_command_buffers(argv) -> bool:
   and jax's backends are not yet up (XLA reads its flags then). True if it takes effect.
 
   It reads `--profile` alone (the benches' own parsers need the backend for their defaults)."""
-  import argparse
-
-  from jax._src import xla_bridge
+  from jax._src import xla_bridge  # jax internals: imported only where a bench asks for a profile
 
   only = argparse.ArgumentParser(add_help=False)
   only.add_argument("--profile", type=int, default=0)
@@ -199,12 +190,10 @@ def read_trace(folder: str) -> list[dict]:
 def _reset_profiler() -> None:
   """After a failed trace: stop it, and clear jax's state if its stop failed half-way, so that
   the next case's trace can start (else every later case reads "already started")."""
-  import contextlib
-
   with contextlib.suppress(Exception):  # nothing was running, or it cannot stop: reset below
     jax.profiler.stop_trace()
   with contextlib.suppress(Exception):  # another jax: nothing more to do
-    from jax._src import profiler as _profiler
+    from jax._src import profiler as _profiler  # jax internals, only after a failed trace
 
     _profiler._profile_state.reset()
 
