@@ -25,7 +25,7 @@ import envs
 from eval import provenance
 from eval.bench.common import machine_info
 from eval.bench.profile import keep_command_buffers, profile_calls
-from rsdrl import trainer as train
+from rsdrl import cpu
 
 
 def _time(fn, *args, repeats: int = 3) -> float:
@@ -81,9 +81,9 @@ def bench_case(case: str, batch: int, steps: int, size: int, profile: int = 0) -
   env = envs.make(name, {"obs": obs, "image_height": size, "image_width": size, **extra})
   bare = env.unwrapped
   # On a CPU, batches above jaxlib's parallel Cholesky split run in chunks, as the trainer does
-  # (rsdrl.trainer.cpu_step_chunk: unchunked they can deadlock a 2-core machine).
-  chunk = train.cpu_step_chunk(bare.nv, batch, 1) if jax.default_backend() == "cpu" else None
-  vmap = lambda fn: train.batched(fn, chunk)  # noqa: E731
+  # (rsdrl.cpu.cpu_step_chunk: unchunked they can deadlock a 2-core machine).
+  chunk = cpu.cpu_step_chunk(bare.nv, batch, 1) if jax.default_backend() == "cpu" else None
+  vmap = lambda fn: cpu.batched(fn, chunk)  # noqa: E731
   state = jax.jit(vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), batch))
   action = jnp.tile(jnp.array([[0.2, 0.05]]), (batch, 1))
 
