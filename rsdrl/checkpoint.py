@@ -143,6 +143,14 @@ def steps(run_dir: Path, which: str = "final") -> list[int]:
   return sorted((int(p.name) for p in folder.iterdir() if p.name.isdigit()), reverse=True)
 
 
+def steps_aside(run_dir: Path) -> list[int]:
+  """Steps a resume found unreadable and moved to RUN/corrupt_checkpoints/, newest first."""
+  folder = Path(run_dir) / "corrupt_checkpoints"
+  if not folder.is_dir():
+    return []
+  return sorted((int(p.name) for p in folder.iterdir() if p.name.isdigit()), reverse=True)
+
+
 def _items(state, with_data: bool) -> dict:
   items = {
     "agent": serialization.to_state_dict(state.seeds.agent),
@@ -185,30 +193,40 @@ def save(mngr, state, config: Config, extra: dict, with_data: bool, run_dir: Pat
   return step
 
 
-def _read_meta_at(mngr, step: int, run_dir: Path) -> dict:
+def _read_meta_at(mngr, step: int, run_dir: Path, advice: bool = True) -> dict:
   import orbax.checkpoint as ocp
 
   try:
     meta = mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
   except Exception as e:  # noqa: BLE001 - orbax raises many kinds on a damaged step
-    raise CorruptCheckpoint(_corrupt_message(run_dir, step, e)) from None
-  if not isinstance(meta, dict) or "fingerprint" not in meta:
-    raise CorruptCheckpoint(_corrupt_message(run_dir, step, ValueError("no run metadata")))
-  return meta
+    message = _corrupt_message(run_dir, step, e, advice=advice)
+  else:
+    if isinstance(meta, dict) and "fingerprint" in meta:
+      return meta
+    message = _corrupt_message(run_dir, step, ValueError("no run metadata"), advice=advice)
+  raise CorruptCheckpoint(message)  # outside the except: orbax's error is not kept alive
 
 
-def _corrupt_message(run_dir: Path, step: int, error: Exception, which: str = "final") -> str:
+def _corrupt_message(
+  run_dir: Path, step: int, error: Exception, which: str = "final", advice: bool = True
+) -> str:
+  """One line: the step that cannot be read, the first line of why; with ``advice``, what to do."""
   where = Path(run_dir) / _FOLDERS[which] / str(step)
   first = str(error).strip().splitlines()[0][:200] if str(error).strip() else type(error).__name__
+  if not where.exists():  # removed while read: the trainer keeps its newest steps only
+    return (
+      f"{where} was removed while it was read (the run is training and keeps its newest "
+      "checkpoints only): run again"
+    )
   if which == "val_best":
     return (
       f"the validation-best agents at {where} cannot be read ({first}); the run's checkpoints "
       "are not affected"
     )
-  return (
-    f"checkpoint step {step} at {where} cannot be read ({first}); remove or move that folder to "
-    "resume from an earlier step, or start a new run"
-  )
+  message = f"checkpoint step {step} at {where} cannot be read ({first})"
+  if not advice:
+    return message
+  return message + "; remove or move that folder to resume from an earlier step, or start a new run"
 
 
 def read_meta(run_dir: Path, fallback: bool = False) -> dict | None:
@@ -266,9 +284,10 @@ def restore(mngr, state, config: Config, sizes, env, run_dir: Path, log: Callabl
   import orbax.checkpoint as ocp
 
   shardings = jax.tree.map(lambda x: x.sharding, state)
+  first = None  # the first step's reason, the one a failure of every step names
   for step in steps(run_dir):
     try:
-      meta = _read_meta_at(mngr, step, run_dir)
+      meta = _read_meta_at(mngr, step, run_dir, advice=False)
       with_data = bool(meta.get("with_data", False))
       template = _items(state, with_data)
       # Shapes, dtypes and the fresh state's shardings: orbax reads each device's slice of the
@@ -278,16 +297,20 @@ def restore(mngr, state, config: Config, sizes, env, run_dir: Path, log: Callabl
       restored = mngr.restore(step, args=ocp.args.Composite(**args))
       break
     except CorruptCheckpoint as e:
-      error = e
+      error = str(e)
     except Exception as e:  # noqa: BLE001
-      error = CorruptCheckpoint(_corrupt_message(run_dir, step, e))
+      error = _corrupt_message(run_dir, step, e, advice=False)
+    first = first or error
     aside = Path(run_dir) / "corrupt_checkpoints"
     aside.mkdir(exist_ok=True)
     shutil.move(str(Path(run_dir) / "checkpoints" / str(step)), str(aside / str(step)))
     mngr.reload()
-    log(f"warning: {error}; moved it to {aside / str(step)} and trying the previous step")
+    log(f"warning: {error}; moved it to {aside / str(step)}, trying the previous step")
   else:
-    raise RunError(f"no readable checkpoint left under {Path(run_dir) / 'checkpoints'}")
+    raise RunError(
+      f"no readable checkpoint left under {Path(run_dir) / 'checkpoints'} ({first}); every step "
+      f"is in {Path(run_dir) / 'corrupt_checkpoints'}: train a new --run"
+    )
   seeds = state.seeds
   loop = restored["loop"]
   iteration = jnp.asarray(loop["iteration"], jnp.int32)
@@ -390,4 +413,5 @@ __all__ = [
   "save_val_best",
   "saves_data",
   "steps",
+  "steps_aside",
 ]
