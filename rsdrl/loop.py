@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rsdrl import checkpoint, presets
+from rsdrl import checkpoint, presets, run_folder
 from rsdrl.checkpoint import RunError
 from rsdrl.config import Config
 from rsdrl.trainer import epoch_metrics, make_mesh, make_train
@@ -255,40 +255,49 @@ def _host_copy(tree):
   return jax.tree.map(lambda x: np.array(x, copy=True), jax.device_get(tree))
 
 
-def _truncate_jsonl(path: Path, env_steps: int) -> None:
-  """Keeps the records up to ``env_steps`` (a resume replays what came after)."""
-  if not path.exists():
-    return
-  keep = [
-    line
-    for line in path.read_text().splitlines()
-    if line.strip() and json.loads(line).get("env_steps", 0) <= env_steps
-  ]
-  tmp = path.with_suffix(".jsonl.tmp")
-  tmp.write_text("".join(line + "\n" for line in keep))
-  tmp.replace(path)
-
-
-def prepare_run_dir(run_dir: Path, resume: bool) -> dict | None:
+def prepare_run_dir(run_dir: Path, resume: bool, lock: bool = False) -> dict | None:
   """Checks the folder before anything is compiled; returns the checkpoint meta to resume
-  from (None: start fresh). Raises RunError with a one-line message."""
+  from (None: start fresh). Raises RunError with a one-line message. A folder another trainer
+  holds (``RUN/.lock``) is refused first; with ``lock`` process 0 creates the folder and takes
+  its lock (``rsdrl.run_folder``) for the rest of the process."""
   if run_dir.exists() and not run_dir.is_dir():
     raise RunError(f"run folder {run_dir} is a file, not a folder: choose another --run")
+  if resume and not run_dir.is_dir():
+    raise RunError(f"--resume: run folder {run_dir} does not exist")
+  primary = jax.process_index() == 0  # the one process that writes the logs holds the lock
+  if primary and (run_dir / run_folder.LOCK_NAME).exists():
+    run_folder.lock(run_dir)
+  meta = _check_run_dir(run_dir, resume)
+  # Again once locked: another trainer may have written between the check and the lock.
+  if lock and primary and run_folder.lock(run_dir, create=True):
+    meta = _check_run_dir(run_dir, resume)
+  return meta
+
+
+def _check_run_dir(run_dir: Path, resume: bool) -> dict | None:
   if resume:
-    if not run_dir.is_dir():
-      raise RunError(f"--resume: run folder {run_dir} does not exist")
     try:
       meta = checkpoint.read_meta(run_dir)  # None: no checkpoint yet, start fresh
     except checkpoint.CorruptCheckpoint:
       return {"corrupt": True}  # restore falls back to an earlier step
+    if meta is None and checkpoint.steps_aside(run_dir):
+      raise RunError(
+        f"--resume: no checkpoint left in {run_dir}: every one proved unreadable and is in "
+        f"{run_dir / 'corrupt_checkpoints'}; starting again would drop the run's metrics: train "
+        "a new --run, or move that folder and metrics.jsonl aside to start this one again"
+      )
     known = ("config.json", "metrics.jsonl", "checkpoints")
-    if meta is None and any(run_dir.iterdir()) and not any((run_dir / k).exists() for k in known):
+    if (
+      meta is None
+      and not run_folder.is_empty(run_dir)
+      and not any((run_dir / k).exists() for k in known)
+    ):
       raise RunError(
         f"--resume: {run_dir} is not a run folder (no config.json, metrics.jsonl or "
         "checkpoints/ in it); its files are left as they are: choose another --run"
       )
     return meta
-  if run_dir.exists() and any(run_dir.iterdir()):
+  if run_dir.exists() and not run_folder.is_empty(run_dir):
     raise RunError(
       f"run folder {run_dir} exists and is not empty; pass --resume to continue it (a folder "
       "without a checkpoint yet starts again from the beginning) or choose another --run"
@@ -360,7 +369,8 @@ def run(
       )
   for warning in split_warnings(config, env, val_env):
     log(f"warning: {warning}")
-  meta = prepare_run_dir(run_dir, resume)
+  created = not run_dir.exists()
+  meta = prepare_run_dir(run_dir, resume, lock=True)
   if meta is not None and not meta.get("corrupt"):
     checkpoint.check_compatible(config, meta)
   primary = jax.process_index() == 0
@@ -369,7 +379,6 @@ def run(
 
     # Every process has checked the folder before the first one writes to it.
     multihost_utils.sync_global_devices("rsdrl: run folder checked")
-  created = not run_dir.exists()
   _write_probe(run_dir)
   try:
     mesh = make_mesh(config.devices)
@@ -377,8 +386,8 @@ def run(
       config, env, eval_env, mesh=mesh, val_env=val_env if config.val_every else None
     )
   except (ValueError, MemoryError) as e:  # the sizes against the devices, before compiling
-    if created and primary and not any(run_dir.iterdir()):
-      run_dir.rmdir()  # refused before anything was written: leave no empty run folder
+    if created and primary:
+      run_folder.remove_if_empty(run_dir)  # refused before anything was written
     if isinstance(e, MemoryError):
       raise
     raise RunError(str(e)) from None
@@ -391,9 +400,6 @@ def run(
       "--set learning_starts=N)"
     )
   with_data = checkpoint.saves_data(config, sizes.replay_bytes)
-
-  from tensorboardX import SummaryWriter
-
   mngr = checkpoint.manager(run_dir)
   state = trainer.init(jax.random.PRNGKey(config.seed))
   last_saved = None
@@ -432,11 +438,7 @@ def run(
     }
   if primary:  # after the resume checks: a refused resume leaves the folder as it was
     (run_dir / "config.json").write_text(json.dumps(config.to_dict(), indent=2))
-  jsonl_path = run_dir / "metrics.jsonl"
-  if primary:
-    _truncate_jsonl(jsonl_path, last_saved or 0)
-  writer = SummaryWriter(str(run_dir / "tb")) if primary else _NoWriter()
-  jsonl = open(jsonl_path if primary else os.devnull, "a")
+  writer, jsonl = _open_logs(run_dir, primary, resume, last_saved, log)
   eval_key = jax.random.PRNGKey(config.seed + 1_000_003)
   for _ in range(start_epoch // config.eval_every if config.eval_every else 0):
     eval_key, _ = jax.random.split(eval_key)  # the evaluations before the resume point
@@ -531,8 +533,7 @@ def run(
           for k, v in record.items():
             if not k.startswith("seeds/"):
               writer.add_scalar(k, v, env_steps)
-          jsonl.write(json.dumps({"epoch": epoch_i + 1, "env_steps": env_steps, **record}) + "\n")
-          jsonl.flush()
+          jsonl.append({"epoch": epoch_i + 1, "env_steps": env_steps, **record})
         if progress is not None:
           progress.update(transitions_per_epoch)
           ret = record.get("train/episode_return")
@@ -598,6 +599,20 @@ def run(
     "perf": perf,
     "metrics": record,
   }
+
+
+def _open_logs(run_dir: Path, primary: bool, resume: bool, last_saved, log: Callable):
+  """(TensorBoard writer, metrics log) of process 0, the others' write nothing. A resume cuts
+  ``metrics.jsonl`` back to the step it resumes from, and TensorBoard hides the events past it
+  (``purge_step``: a SessionLog START at the next step)."""
+  if not primary:
+    return _NoWriter(), run_folder.MetricsLog(None)
+  from tensorboardX import SummaryWriter
+
+  jsonl_path = run_dir / "metrics.jsonl"
+  run_folder.truncate_metrics(jsonl_path, last_saved or 0, log)
+  purge = (last_saved or 0) + 1 if resume else None
+  return SummaryWriter(str(run_dir / "tb"), purge_step=purge), run_folder.MetricsLog(jsonl_path)
 
 
 class _NoWriter:
