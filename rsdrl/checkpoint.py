@@ -100,11 +100,8 @@ def save_val_best(run_dir: Path, step: int, agent_state, meta: dict) -> None:
     )
     mngr.save(step, args=args, force=True)
     mngr.wait_until_finished()
-  except OSError as e:
-    raise RunError(
-      f"cannot write the validation-best agents {step} under {Path(run_dir) / 'val_best'}: "
-      f"{e.strerror or e}"
-    ) from None
+  except Exception as e:  # noqa: BLE001 - orbax wraps a full disk in a ValueError
+    _raise_write_error(e, f"the validation-best agents {step}", Path(run_dir) / "val_best", step)
   finally:
     mngr.close()
 
@@ -186,11 +183,33 @@ def save(mngr, state, config: Config, extra: dict, with_data: bool, run_dir: Pat
   try:
     mngr.save(step, args=ocp.args.Composite(meta=ocp.args.JsonSave(meta), **args), force=True)
     mngr.wait_until_finished()
-  except OSError as e:
-    raise RunError(
-      f"cannot write checkpoint {step} under {Path(run_dir) / 'checkpoints'}: {e.strerror or e}"
-    ) from None
+  except Exception as e:  # noqa: BLE001 - orbax wraps a full disk in a ValueError
+    _raise_write_error(e, f"checkpoint {step}", Path(run_dir) / "checkpoints", step)
   return step
+
+
+def _is_write_error(error: BaseException) -> bool:
+  """An I/O failure (a full disk, a missing or read-only folder), as orbax raises it: an OSError,
+  or tensorstore's RESOURCE_EXHAUSTED and the like inside a ValueError."""
+  text = str(error)
+  return isinstance(error, OSError) or any(
+    s in text for s in ("RESOURCE_EXHAUSTED", "No space left", "PERMISSION_DENIED", "Disk quota")
+  )
+
+
+def _raise_write_error(error: BaseException, what: str, folder: Path, step: int):
+  """RunError in one line (the reason and the free space), after removing the partial
+  ``<step>.orbax-checkpoint-tmp*`` folder; ``error`` itself where it is no I/O failure."""
+  if not _is_write_error(error):
+    raise error
+  for partial in folder.glob(f"{step}.orbax-checkpoint-tmp*") if folder.is_dir() else ():
+    shutil.rmtree(partial, ignore_errors=True)
+  from rsdrl.run_folder import write_error_message
+
+  raise RunError(
+    write_error_message(f"{what} under {folder}", folder, error)
+    + "; what was saved before is kept: free space and resume with --resume"
+  ) from None
 
 
 def _read_meta_at(mngr, step: int, run_dir: Path, advice: bool = True) -> dict:
