@@ -70,10 +70,12 @@ def main(argv=None):
   rows = []
   if args.reference:
     env = envs.make("CarTrack", {"obs": "sensor"}, held_out=True, wrap=False)
-    rows.append(("reference lane keeper (pure pursuit)", env, evaluate.reference_policy, None))
+    rows.append(("reference lane keeper (pure pursuit)", env, evaluate.reference_policy, None, 0))
   for run in args.run:
     try:
-      policy, config = evaluate.policy_from_run(run, which=args.agent)
+      # One step, read once: a run still training saves newer ones while this one is scored.
+      step = checkpoint.agent_step(Path(run), args.agent)
+      policy, config = evaluate.policy_from_run(run, which=args.agent, step=step)
     except (checkpoint.RunError, FileNotFoundError, ValueError) as e:
       parser.error(f"--run {run}: {e}")
     env = evaluate.held_out_env(config)
@@ -84,10 +86,10 @@ def main(argv=None):
     if args.split == "train":  # the run's own layouts, in the fixed evaluation weather
       overrides = {**dict(config.env_overrides), "obs": config.obs, "randomize_weather": False}
       env = envs.make(config.env, overrides, wrap=False)
-    rows.append((f"{config.algo.upper()} {config.obs} ({Path(run).name})", env, policy, run))
+    rows.append((f"{config.algo.upper()} {config.obs} ({Path(run).name})", env, policy, run, step))
 
   results = []
-  for name, env, policy, run in rows:
+  for name, env, policy, run, step in rows:
     start = time.perf_counter()
     per_route = jax.device_get(evaluate.make_rollout(env, policy, args.routes)())
     summary = evaluate.summarize(per_route)
@@ -113,7 +115,7 @@ def main(argv=None):
           "split": args.split,
           "agent": args.agent,
           # The env step of the checkpoint scored: a later resume makes this file stale.
-          "checkpoint_step": checkpoint.steps(Path(run), args.agent)[0],
+          "checkpoint_step": step,
           "device": str(jax.devices()[0]),
         },
       )

@@ -249,14 +249,19 @@ def reference_policy(obs):
   return jax.vmap(lane_keeping_action)(sensor)
 
 
-def policy_from_run(run_dir: str | Path, seed_index: int = 0, which: str = "final"):
+def policy_from_run(
+  run_dir: str | Path, seed_index: int = 0, which: str = "final", step: int | None = None
+):
   """(deterministic batched policy, run config) from the latest checkpoint of a run, or from
-  its validation-best agent (``which="val_best"``)."""
+  its validation-best agent (``which="val_best"``); ``step``: of that env step (the config and
+  the agent both come from it)."""
   from rsdrl import checkpoint
 
-  config = checkpoint.read_config(Path(run_dir))
+  if step is None:
+    step = checkpoint.agent_step(Path(run_dir), which)
+  config = checkpoint.read_config(Path(run_dir), step)
   agent_module, agent_state, config = checkpoint.load_agent(
-    Path(run_dir), held_out_env(config), seed_index, which
+    Path(run_dir), held_out_env(config), seed_index, which, step
   )
 
   def policy(obs):

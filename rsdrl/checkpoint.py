@@ -269,8 +269,14 @@ def read_meta(run_dir: Path, fallback: bool = False) -> dict | None:
     mngr.close()
 
 
-def read_config(run_dir: Path) -> Config:
-  """The config a run was trained with (from its newest checkpoint)."""
+def read_config(run_dir: Path, step: int | None = None) -> Config:
+  """The config a run was trained with (from its newest checkpoint, or that of ``step``)."""
+  if step is not None:
+    mngr = manager(run_dir, read_only=True)
+    try:
+      return Config.from_dict(_read_meta_at(mngr, step, run_dir)["config"])
+    finally:
+      mngr.close()
   meta = read_meta(run_dir)
   if meta is None:
     raise FileNotFoundError(
@@ -362,15 +368,47 @@ def restore(mngr, state, config: Config, sizes, env, run_dir: Path, log: Callabl
   return jax.device_put(state, shardings), meta
 
 
-def load_agent(run_dir: Path, env, seed_index: int = 0, which: str = "final"):
+def agent_step(run_dir: Path, which: str) -> int:
+  """The newest step of ``which``'s agents; RunError where there is none that belongs to the
+  newest checkpoint."""
+  if which == "final":
+    found = steps(run_dir)
+    if not found:
+      raise FileNotFoundError(
+        f"no checkpoint under {Path(run_dir) / 'checkpoints'}; train a run first (make train "
+        "RUN=...)"
+      )
+    return found[0]
+  if not steps(run_dir, which):
+    raise RunError(
+      f"{Path(run_dir) / 'val_best'} has no validation-best agents: the run trained with "
+      "val_every=0 or stopped before its first checkpoint"
+    )
+  # Written beside each checkpoint: one of another step belongs to another stretch of the
+  # run (resumed with val_every=0, or cut between the two saves), whose "final" agents differ.
+  saved, newest = steps(run_dir, which)[0], (steps(run_dir) or [None])[0]
+  if saved != newest:
+    raise RunError(
+      f"the validation-best agents under {Path(run_dir) / 'val_best'} are of env step "
+      f"{saved}, the newest checkpoint of {newest}: they do not belong to this checkpoint"
+    )
+  return saved
+
+
+def load_agent(
+  run_dir: Path, env, seed_index: int = 0, which: str = "final", step: int | None = None
+):
   """(agent module, agent state of seed ``seed_index``, run config) from a run's newest
-  readable checkpoint (``which="final"``) or its validation-best agents (``"val_best"``).
+  readable checkpoint (``which="final"``) or its validation-best agents (``"val_best"``), or
+  those of env step ``step``: the config and the agent come from that one step, read once.
   ``env``: an env with the run's observation (e.g. its held-out variant)."""
   import orbax.checkpoint as ocp
 
   if which not in WHICH:
     raise ValueError(f"which={which!r} is not valid; expected one of {WHICH}")
-  config = read_config(run_dir)
+  if step is None:
+    step = agent_step(run_dir, which)
+  config = read_config(run_dir, step)
   if not 0 <= seed_index < config.num_seeds:
     raise ValueError(
       f"seed_index {seed_index} out of range: the run trained {config.num_seeds} seed(s)"
@@ -388,32 +426,16 @@ def load_agent(run_dir: Path, env, seed_index: int = 0, which: str = "final"):
     lambda x: jax.ShapeDtypeStruct((config.num_seeds,) + x.shape, x.dtype, sharding=device),
     serialization.to_state_dict(template),
   )
-  if which == "val_best":
-    if not steps(run_dir, which):
-      raise RunError(
-        f"{Path(run_dir) / 'val_best'} has no validation-best agents: the run trained with "
-        "val_every=0 or stopped before its first checkpoint"
-      )
-    # Written beside each checkpoint: one of another step belongs to another stretch of the
-    # run (resumed with val_every=0, or cut between the two saves), whose "final" agents differ.
-    saved, newest = steps(run_dir, which)[0], (steps(run_dir) or [None])[0]
-    if saved != newest:
-      raise RunError(
-        f"the validation-best agents under {Path(run_dir) / 'val_best'} are of env step "
-        f"{saved}, the newest checkpoint of {newest}: they do not belong to this checkpoint"
-      )
   mngr = manager(run_dir, read_only=True, which=which)
   try:
-    step = steps(run_dir, which)[0]
-    try:
-      restored = mngr.restore(
-        step, args=ocp.args.Composite(agent=ocp.args.StandardRestore(stacked))
-      )["agent"]
-    except Exception as e:  # noqa: BLE001
-      raise CorruptCheckpoint(_corrupt_message(run_dir, step, e, which)) from None
+    restored = mngr.restore(step, args=ocp.args.Composite(agent=ocp.args.StandardRestore(stacked)))
+  except Exception as e:  # noqa: BLE001
+    restored, message = None, _corrupt_message(run_dir, step, e, which)
   finally:
     mngr.close()
-  one_seed = jax.tree.map(lambda x: jnp.asarray(x[seed_index]), restored)
+  if restored is None:  # raised outside the except: orbax's error is not kept alive
+    raise CorruptCheckpoint(message)
+  one_seed = jax.tree.map(lambda x: jnp.asarray(x[seed_index]), restored["agent"])
   return agent, serialization.from_state_dict(template, one_seed), config
 
 
@@ -421,6 +443,7 @@ __all__ = [
   "BUFFER_AUTO_BYTES",
   "CorruptCheckpoint",
   "RunError",
+  "agent_step",
   "check_compatible",
   "load_agent",
   "manager",
