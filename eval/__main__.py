@@ -47,6 +47,12 @@ def main(argv=None):
   )
   parser.add_argument("--table", help="write a Markdown table of all rows here")
   parser.add_argument("--json", help="write all rows as JSON here")
+  parser.add_argument(
+    "--out",
+    metavar="DIR",
+    help="write each run's eval JSON to DIR/<run folder name>/ instead of into the run folder "
+    "(e.g. for a read-only, archived run)",
+  )
   args = parser.parse_args(argv)
   if not args.run and not args.reference:
     parser.error("nothing to evaluate: give --run RUN (repeatable) and/or --reference")
@@ -58,14 +64,19 @@ def main(argv=None):
   for flag, path in (("--table", args.table), ("--json", args.json)):
     if path and (problem := output_problem(path)):
       parser.error(f"{flag} {path}: {problem}")
+  if args.out and (problem := output_problem(Path(args.out) / "eval.json")):
+    parser.error(f"--out {args.out}: {problem}")
   for run in args.run:
     if not checkpoint.steps(Path(run)):
       parser.error(
         f"--run {run}: no checkpoint under {Path(run) / 'checkpoints'} (expected a run folder "
         "written by `make train`)"
       )
-    if not os.access(run, os.W_OK | os.X_OK):
-      parser.error(f"--run {run}: cannot write its eval JSON there (permission denied)")
+    if not args.out and not os.access(run, os.W_OK | os.X_OK):
+      parser.error(
+        f"--run {run}: cannot write its eval JSON there (permission denied); pass --out DIR to "
+        "write it elsewhere"
+      )
 
   rows = []
   if args.reference:
@@ -101,8 +112,11 @@ def main(argv=None):
       f"{100 * summary['route_completion']:.1f}%, goal {100 * summary['goal_rate']:.0f}%"
     )
     if run is not None:
-      evaluate.write_json(
-        Path(run)
+      folder = Path(args.out) / Path(run).resolve().name if args.out else Path(run)
+      _write(
+        parser,
+        evaluate.write_json,
+        folder
         / (
           ("eval" if args.split == "held-out" else "eval_train")
           + ("_val_best" if args.agent == "val_best" else "")
@@ -120,15 +134,26 @@ def main(argv=None):
         },
       )
   if args.table:
-    Path(args.table).parent.mkdir(parents=True, exist_ok=True)
-    write_atomic(args.table, evaluate.markdown_table(results))
+    _write(parser, write_atomic, args.table, evaluate.markdown_table(results))
     print(f"wrote {args.table}")
   if args.json:
-    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    evaluate.write_json(
+    _write(
+      parser,
+      evaluate.write_json,
       Path(args.json),
       {"rows": [{"name": n, **s} for n, s in results], "device": str(jax.devices()[0])},
     )
+
+
+def _write(parser, write, path, payload) -> None:
+  """``write(path, payload)``, its folder created; a failure (a full disk) is a one-line error."""
+  from rsdrl.run_folder import write_error_message
+
+  try:
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    write(path, payload)
+  except OSError as e:
+    parser.exit(1, f"{parser.prog}: error: {write_error_message(str(path), Path(path), e)}\n")
 
 
 if __name__ == "__main__":

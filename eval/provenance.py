@@ -34,8 +34,12 @@ def write_atomic(path, text: str) -> None:
   killed midway) sees the old file or the new one, never a part of it."""
   path = Path(path)
   tmp = path.with_name(path.name + ".tmp")
-  tmp.write_text(text)
-  tmp.replace(path)
+  try:
+    tmp.write_text(text)
+    tmp.replace(path)
+  except OSError:
+    tmp.unlink(missing_ok=True)  # a full disk leaves no partial file
+    raise
 
 
 def output_problem(path) -> str | None:
