@@ -291,6 +291,13 @@ def _validate_sizes(config: Config) -> None:
       f"before learning, which does not fit in replay_capacity={config.replay_capacity} "
       f"({per_env} steps of each env): {fix}"
     )
+  if config.batch_size > config.replay_capacity:
+    raise ValueError(
+      f"batch_size={config.batch_size} is above replay_capacity={config.replay_capacity}: a "
+      "batch would draw more transitions than the buffer can ever hold: set --set "
+      f"batch_size={config.replay_capacity} or less, or --set "
+      f"replay_capacity={config.batch_size} or more"
+    )
   if config.steps_per_epoch % config.chunk_steps:
     raise ValueError(
       f"chunk_steps={config.chunk_steps} must divide steps_per_epoch={config.steps_per_epoch}"

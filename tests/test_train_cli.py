@@ -517,7 +517,8 @@ def test_run_folder_refusals_leave_files_as_they_were(tmp_path, capsys, no_compi
 
 def test_oversized_batch_is_refused_and_leaves_no_run_folder(tmp_path, capsys):
   run = tmp_path / "run"
-  assert cli.main(PROBE + SMALL + ["--run", str(run), "--set", "batch_size=10000000000"]) == 1
+  big = ["--set", "batch_size=10000000000", "--set", "replay_capacity=10000000000"]
+  assert cli.main(PROBE + SMALL + ["--run", str(run)] + big) == 1
   err = capsys.readouterr().err
   assert (
     "batch_size=10000000000: the sampled transitions" in err and "lower --set batch_size" in err
