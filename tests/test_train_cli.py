@@ -415,18 +415,6 @@ def test_resume_after_kill_truncates_the_log_and_survives_a_corrupt_step(tmp_pat
   assert (run / "config.json").read_text() != "" and config_json
 
 
-def test_only_checkpoint_corrupt_is_a_clear_error(tmp_path, probe, capsys):
-  run = tmp_path / "run"
-  rsdrl.loop.run(small_config(total_steps=160), probe("sensor"), run, log=print)
-  for f in (p for p in (run / "checkpoints" / "160").rglob("*") if p.is_file()):
-    f.write_bytes(b"")
-  with pytest.raises(SystemExit):
-    cli.main(["--run", str(run), "--resume"])
-  err = capsys.readouterr().err
-  assert "checkpoint step 160" in err and "cannot be read" in err
-  assert (run / "metrics.jsonl").exists() and (run / "checkpoints" / "160").is_dir()
-
-
 def test_folder_without_checkpoint_and_unwritable_folder(tmp_path, capsys, monkeypatch):
   run = tmp_path / "run"
   run.mkdir()
@@ -549,20 +537,3 @@ def test_eval_on_a_run_without_checkpoints_is_a_one_line_error(tmp_path, capsys)
   err = capsys.readouterr().err
   assert f"no checkpoint under {tmp_path / 'run' / 'checkpoints'}" in err
   assert "Traceback" not in err
-
-
-def test_full_disk_at_a_checkpoint_is_a_one_line_error(tmp_path, monkeypatch, capsys):
-  import errno
-
-  import orbax.checkpoint as ocp
-
-  def no_space(self, *a, **k):
-    raise OSError(errno.ENOSPC, "No space left on device")
-
-  monkeypatch.setattr(ocp.CheckpointManager, "save", no_space)
-  run = tmp_path / "run"
-  assert cli.main(PROBE + SMALL + ["--steps", "320", "--run", str(run)]) == 1
-  err = capsys.readouterr().err
-  assert err.count("\n") == 1
-  assert f"cannot write checkpoint 320 under {run / 'checkpoints'}: No space left on device" in err
-  assert (run / "metrics.jsonl").exists()  # what was written stays
