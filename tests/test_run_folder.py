@@ -126,6 +126,16 @@ def test_batch_above_the_replay_capacity_is_refused_before_compile(capsys, no_co
   assert "--set batch_size=2000 or less, or --set replay_capacity=4000 or more" in err
 
 
+def test_a_full_disk_at_another_run_file_is_one_line(tmp_path, monkeypatch, capsys):
+  def no_space(config, env, run_dir, **kw):
+    raise OSError(errno.ENOSPC, "No space left on device", str(run_dir / "perf.json"))
+
+  monkeypatch.setattr(rsdrl.loop, "run", no_space)
+  assert cli.main(PROBE + SMALL + ["--run", str(tmp_path / "run")]) == 1
+  err = capsys.readouterr().err
+  assert err == f"error: {tmp_path / 'run' / 'perf.json'}: No space left on device\n"
+
+
 def test_torn_last_metrics_line_is_dropped_and_a_bad_one_before_it_refused(tmp_path):
   path = tmp_path / "metrics.jsonl"
   whole = [json.dumps({"epoch": i, "env_steps": 160 * i}) for i in (1, 2, 3)]

@@ -347,6 +347,9 @@ def main(argv=None) -> int:
   except (RunError, MemoryError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 1
+  except OSError as e:  # e.g. a full disk at config.json or perf.json
+    print(f"error: {e.filename or run_dir}: {e.strerror or e}", file=sys.stderr)
+    return 1
   perf = result["perf"]
   if perf is None:
     return 0
