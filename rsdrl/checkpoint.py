@@ -65,12 +65,31 @@ def _not_the_read_only_note(record: logging.LogRecord) -> bool:
   return not str(record.msg).startswith("Given directory is read only")
 
 
+# How tensorstore and the OS word a write that failed for want of space.
+_FULL_DISK = ("RESOURCE_EXHAUSTED", "No space left on device", "Disk quota exceeded")
+
+
+def _not_a_full_disk_echo(record: logging.LogRecord) -> bool:
+  """absl's and asyncio's log filter: drops the tracebacks of orbax's writer threads and tasks
+  on a full disk (one per array), which ``save`` reports as one RunError."""
+  try:
+    text = record.getMessage()
+  except (TypeError, ValueError):
+    text = str(record.msg)
+  if record.exc_info and record.exc_info[1] is not None:
+    text += str(record.exc_info[1])
+  return not any(s in text for s in _FULL_DISK)
+
+
 def manager(run_dir: Path, read_only: bool = False, which: str = "final"):
   import orbax.checkpoint as ocp
 
   absl_log = logging.getLogger("absl")
   if _not_the_read_only_note not in absl_log.filters:
     absl_log.addFilter(_not_the_read_only_note)
+  for log in (absl_log, logging.getLogger("asyncio")):
+    if _not_a_full_disk_echo not in log.filters:
+      log.addFilter(_not_a_full_disk_echo)
 
   keep = 2 if which == "final" else 1
   # Read only: the options orbax would otherwise override, each with a warning.
@@ -192,9 +211,7 @@ def _is_write_error(error: BaseException) -> bool:
   """An I/O failure (a full disk, a missing or read-only folder), as orbax raises it: an OSError,
   or tensorstore's RESOURCE_EXHAUSTED and the like inside a ValueError."""
   text = str(error)
-  return isinstance(error, OSError) or any(
-    s in text for s in ("RESOURCE_EXHAUSTED", "No space left", "PERMISSION_DENIED", "Disk quota")
-  )
+  return isinstance(error, OSError) or any(s in text for s in (*_FULL_DISK, "PERMISSION_DENIED"))
 
 
 def _raise_write_error(error: BaseException, what: str, folder: Path, step: int):

@@ -3,6 +3,7 @@ and an eval while it trains (rsdrl/run_folder.py, on the probe env)."""
 
 import errno
 import json
+import logging
 import os
 import shutil
 import subprocess
@@ -186,6 +187,8 @@ def full_disk_at(monkeypatch, run, at):
     partial = run / "checkpoints" / f"{step}.orbax-checkpoint-tmp-1700000000"
     (partial / "agent").mkdir(parents=True)
     (partial / "agent" / "part").write_bytes(b"x" * 100)
+    # What orbax's writer threads log, one traceback per array, before save raises.
+    logging.getLogger("absl").error("_SignalingThread.run() raised: RESOURCE_EXHAUSTED: ...")
     raise ValueError(
       f"RESOURCE_EXHAUSTED: Error writing local file {partial}/agent/part: No space left on "
       "device [source locations='tensorstore/internal/os/file_util_posix.cc:123']\nmore"
@@ -212,7 +215,7 @@ def fake_rollout(run, moves):
 
 
 def test_full_disk_torn_line_eval_while_training_and_every_checkpoint_corrupt(
-  tmp_path, monkeypatch, capsys
+  tmp_path, monkeypatch, capsys, caplog
 ):
   run = tmp_path / "run"
   # A full disk at the checkpoint of 640: one line, no partial temp folder, nothing lost.
@@ -224,6 +227,7 @@ def test_full_disk_torn_line_eval_while_training_and_every_checkpoint_corrupt(
   assert err.count("\n") == 1, err
   assert f"cannot write checkpoint 640 under {run / 'checkpoints'}: RESOURCE_EXHAUSTED" in err
   assert "MiB free there); what was saved before is kept" in err
+  assert not [r for r in caplog.records if "RESOURCE_EXHAUSTED" in r.getMessage()]
   assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["320"]
   first = records(run)
   assert [r["env_steps"] for r in first] == [160, 320, 480, 640]
