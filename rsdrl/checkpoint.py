@@ -160,11 +160,13 @@ def steps(run_dir: Path, which: str = "final") -> list[int]:
 
 
 def steps_aside(run_dir: Path) -> list[int]:
-  """Steps a resume found unreadable and moved to RUN/corrupt_checkpoints/, newest first."""
+  """Steps a resume found unreadable and moved to RUN/corrupt_checkpoints/ (``<step>`` or
+  ``<step>-<n>``), newest first."""
   folder = Path(run_dir) / "corrupt_checkpoints"
   if not folder.is_dir():
     return []
-  return sorted((int(p.name) for p in folder.iterdir() if p.name.isdigit()), reverse=True)
+  found = (p.name.split("-")[0] for p in folder.iterdir())
+  return sorted((int(name) for name in found if name.isdigit()), reverse=True)
 
 
 def _items(state, with_data: bool) -> dict:
@@ -343,11 +345,9 @@ def restore(mngr, state, config: Config, sizes, env, run_dir: Path, log: Callabl
     except Exception as e:  # noqa: BLE001
       error = _corrupt_message(run_dir, step, e, advice=False)
     first = first or error
-    aside = Path(run_dir) / "corrupt_checkpoints"
-    aside.mkdir(exist_ok=True)
-    shutil.move(str(Path(run_dir) / "checkpoints" / str(step)), str(aside / str(step)))
+    target = _move_aside(run_dir, step)
     mngr.reload()
-    log(f"warning: {error}; moved it to {aside / str(step)}, trying the previous step")
+    log(f"warning: {error}; moved it to {target}, trying the previous step")
   else:
     raise RunError(
       f"no readable checkpoint left under {Path(run_dir) / 'checkpoints'} ({first}); every step "
@@ -410,6 +410,19 @@ def agent_step(run_dir: Path, which: str) -> int:
       f"{saved}, the newest checkpoint of {newest}: they do not belong to this checkpoint"
     )
   return saved
+
+
+def _move_aside(run_dir: Path, step: int) -> Path:
+  """Moves checkpoint ``step`` to RUN/corrupt_checkpoints/ (``<step>-2`` etc. beside an earlier
+  one of the same step); returns where it went."""
+  aside = Path(run_dir) / "corrupt_checkpoints"
+  aside.mkdir(exist_ok=True)
+  target, n = aside / str(step), 1
+  while target.exists():
+    n += 1
+    target = aside / f"{step}-{n}"
+  shutil.move(str(Path(run_dir) / "checkpoints" / str(step)), str(target))
+  return target
 
 
 def load_agent(
