@@ -254,6 +254,18 @@ def test_full_disk_torn_line_eval_while_training_and_every_checkpoint_corrupt(
   assert "dropped the torn last line" in out and "resumed" in out
   assert without_perf(records(run)) == without_perf(first)
   assert checkpoint.steps(run) == [640, 320]
+  # Garbage in the newest step: the resume names it, moves it aside (saying so, with no advice
+  # to move it) and continues from 320 as before.
+  for f in (run / "checkpoints" / "640").rglob("*"):
+    if f.is_file():
+      f.write_bytes(b"garbage")
+  assert cli.main(["--run", str(run), "--resume", "--steps", "800"]) == 0
+  out = capsys.readouterr().out
+  assert "checkpoint step 640" in out and "cannot be read" in out and "remove or move" not in out
+  assert f"moved it to {run / 'corrupt_checkpoints' / '640'}, trying the previous step" in out
+  assert without_perf(records(run))[:4] == without_perf(first)
+  assert [r["env_steps"] for r in records(run)] == [160, 320, 480, 640, 800]
+  assert checkpoint.steps(run) == [800, 640] and checkpoint.steps_aside(run) == [640]
 
   # An eval while the run trains: the step read once, config and agent from it.
   from eval import evaluate
@@ -275,8 +287,8 @@ def test_full_disk_torn_line_eval_while_training_and_every_checkpoint_corrupt(
   monkeypatch.setattr(evaluate, "make_rollout", fake_rollout(run, moves))
   eval_main(["--run", str(run), "--routes", "2"])
   capsys.readouterr()
-  assert moves == [960] and read == [640]
-  assert json.loads((run / "eval.json").read_text())["checkpoint_step"] == 640
+  assert moves == [960] and read == [800]
+  assert json.loads((run / "eval.json").read_text())["checkpoint_step"] == 800
   shutil.rmtree(run / "checkpoints" / "960")
   # A step that vanishes under the reader (the trainer keeps its newest two) is one line.
   with pytest.raises(RunError, match=r"checkpoints/480 was removed while it was read"):
@@ -313,18 +325,18 @@ def test_full_disk_torn_line_eval_while_training_and_every_checkpoint_corrupt(
 
   # Every checkpoint unreadable: the resume moves them aside and fails in one line that names
   # the first reason; a second resume refuses too, and the history stays whole both times.
-  for step in (640, 320):
+  for step in (800, 640):
     for f in (run / "checkpoints" / str(step) / "agent").rglob("*"):
       if f.is_file():
         f.write_bytes(b"garbage")
   kept = (run / "metrics.jsonl").read_bytes()
-  assert cli.main(["--run", str(run), "--resume", "--steps", "960"]) == 1
+  assert cli.main(["--run", str(run), "--resume", "--steps", "1120"]) == 1
   captured = capsys.readouterr()
   assert captured.out.count("moved it to") == 2 and "remove or move" not in captured.out
   assert captured.err.count("\n") == 1
-  assert "no readable checkpoint left" in captured.err and "step 640" in captured.err
-  assert cli.main(["--run", str(run), "--resume", "--steps", "960"]) == 1
+  assert "no readable checkpoint left" in captured.err and "step 800" in captured.err
+  assert cli.main(["--run", str(run), "--resume", "--steps", "1120"]) == 1
   err = capsys.readouterr().err
   assert err.count("\n") == 1 and "every one proved unreadable" in err
   assert (run / "metrics.jsonl").read_bytes() == kept
-  assert checkpoint.steps_aside(run) == [640, 320]
+  assert checkpoint.steps_aside(run) == [800, 640, 640]  # the second 640 beside the first

@@ -390,31 +390,6 @@ def test_a_second_signal_stops_at_once_while_the_main_thread_is_in_c():
   assert "SIGTERM again: stopped at once, nothing saved" in err
 
 
-def test_resume_after_kill_truncates_the_log_and_survives_a_corrupt_step(tmp_path, probe, capsys):
-  run = tmp_path / "run"
-  config = small_config(checkpoint_every=2, checkpoint_buffer=True)
-  rsdrl.loop.run(config.replace(total_steps=8 * 20 * 5), probe("sensor"), run, log=print)
-  assert checkpoint.steps(run) == [800, 640]
-  # As if killed by kill -9 after epoch 5 was logged but before it was saved: only 640 is left.
-  shutil.rmtree(run / "checkpoints" / "800")
-  rsdrl.loop.run(config, probe("sensor"), run, resume=True, log=print)
-  assert [r["env_steps"] for r in read_jsonl(run)] == [160, 320, 480, 640, 800, 960]
-  # Garbage in the newest step: a resume names it, moves it aside and uses the previous step.
-  newest = run / "checkpoints" / "960"
-  for f in (p for p in newest.rglob("*") if p.is_file()):
-    f.write_bytes(b"garbage")
-  config_json = (run / "config.json").read_text()
-  result = rsdrl.loop.run(
-    config.replace(total_steps=8 * 20 * 7), probe("sensor"), run, resume=True, log=print
-  )
-  out = capsys.readouterr().out
-  assert "checkpoint step 960" in out and "cannot be read" in out and "corrupt_checkpoints" in out
-  assert (run / "corrupt_checkpoints" / "960").is_dir()
-  assert result["env_steps"] == 8 * 20 * 7
-  assert [r["env_steps"] for r in read_jsonl(run)] == [160, 320, 480, 640, 800, 960, 1120]
-  assert (run / "config.json").read_text() != "" and config_json
-
-
 def test_folder_without_checkpoint_and_unwritable_folder(tmp_path, capsys, monkeypatch):
   run = tmp_path / "run"
   run.mkdir()
