@@ -47,6 +47,12 @@ def main(argv=None):
   )
   parser.add_argument("--table", help="write a Markdown table of all rows here")
   parser.add_argument("--json", help="write all rows as JSON here")
+  parser.add_argument(
+    "--out",
+    metavar="DIR",
+    help="write each run's eval JSON to DIR/<run folder name>/ instead of into the run folder "
+    "(e.g. for a read-only, archived run)",
+  )
   args = parser.parse_args(argv)
   if not args.run and not args.reference:
     parser.error("nothing to evaluate: give --run RUN (repeatable) and/or --reference")
@@ -58,22 +64,29 @@ def main(argv=None):
   for flag, path in (("--table", args.table), ("--json", args.json)):
     if path and (problem := output_problem(path)):
       parser.error(f"{flag} {path}: {problem}")
+  if args.out and (problem := output_problem(Path(args.out) / "eval.json")):
+    parser.error(f"--out {args.out}: {problem}")
   for run in args.run:
     if not checkpoint.steps(Path(run)):
       parser.error(
         f"--run {run}: no checkpoint under {Path(run) / 'checkpoints'} (expected a run folder "
         "written by `make train`)"
       )
-    if not os.access(run, os.W_OK | os.X_OK):
-      parser.error(f"--run {run}: cannot write its eval JSON there (permission denied)")
+    if not args.out and not os.access(run, os.W_OK | os.X_OK):
+      parser.error(
+        f"--run {run}: cannot write its eval JSON there (permission denied); pass --out DIR to "
+        "write it elsewhere"
+      )
 
   rows = []
   if args.reference:
     env = envs.make("CarTrack", {"obs": "sensor"}, held_out=True, wrap=False)
-    rows.append(("reference lane keeper (pure pursuit)", env, evaluate.reference_policy, None))
+    rows.append(("reference lane keeper (pure pursuit)", env, evaluate.reference_policy, None, 0))
   for run in args.run:
     try:
-      policy, config = evaluate.policy_from_run(run, which=args.agent)
+      # One step, read once: a run still training saves newer ones while this one is scored.
+      step = checkpoint.agent_step(Path(run), args.agent)
+      policy, config = evaluate.policy_from_run(run, which=args.agent, step=step)
     except (checkpoint.RunError, FileNotFoundError, ValueError) as e:
       parser.error(f"--run {run}: {e}")
     env = evaluate.held_out_env(config)
@@ -84,10 +97,10 @@ def main(argv=None):
     if args.split == "train":  # the run's own layouts, in the fixed evaluation weather
       overrides = {**dict(config.env_overrides), "obs": config.obs, "randomize_weather": False}
       env = envs.make(config.env, overrides, wrap=False)
-    rows.append((f"{config.algo.upper()} {config.obs} ({Path(run).name})", env, policy, run))
+    rows.append((f"{config.algo.upper()} {config.obs} ({Path(run).name})", env, policy, run, step))
 
   results = []
-  for name, env, policy, run in rows:
+  for name, env, policy, run, step in rows:
     start = time.perf_counter()
     per_route = jax.device_get(evaluate.make_rollout(env, policy, args.routes)())
     summary = evaluate.summarize(per_route)
@@ -99,8 +112,11 @@ def main(argv=None):
       f"{100 * summary['route_completion']:.1f}%, goal {100 * summary['goal_rate']:.0f}%"
     )
     if run is not None:
-      evaluate.write_json(
-        Path(run)
+      folder = Path(args.out) / Path(run).resolve().name if args.out else Path(run)
+      _write(
+        parser,
+        evaluate.write_json,
+        folder
         / (
           ("eval" if args.split == "held-out" else "eval_train")
           + ("_val_best" if args.agent == "val_best" else "")
@@ -113,20 +129,31 @@ def main(argv=None):
           "split": args.split,
           "agent": args.agent,
           # The env step of the checkpoint scored: a later resume makes this file stale.
-          "checkpoint_step": checkpoint.steps(Path(run), args.agent)[0],
+          "checkpoint_step": step,
           "device": str(jax.devices()[0]),
         },
       )
   if args.table:
-    Path(args.table).parent.mkdir(parents=True, exist_ok=True)
-    write_atomic(args.table, evaluate.markdown_table(results))
+    _write(parser, write_atomic, args.table, evaluate.markdown_table(results))
     print(f"wrote {args.table}")
   if args.json:
-    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    evaluate.write_json(
+    _write(
+      parser,
+      evaluate.write_json,
       Path(args.json),
       {"rows": [{"name": n, **s} for n, s in results], "device": str(jax.devices()[0])},
     )
+
+
+def _write(parser, write, path, payload) -> None:
+  """``write(path, payload)``, its folder created; a failure (a full disk) is a one-line error."""
+  from rsdrl.run_folder import write_error_message
+
+  try:
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    write(path, payload)
+  except OSError as e:
+    parser.exit(1, f"{parser.prog}: error: {write_error_message(str(path), Path(path), e)}\n")
 
 
 if __name__ == "__main__":

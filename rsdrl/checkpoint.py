@@ -65,12 +65,31 @@ def _not_the_read_only_note(record: logging.LogRecord) -> bool:
   return not str(record.msg).startswith("Given directory is read only")
 
 
+# How tensorstore and the OS word a write that failed for want of space.
+_FULL_DISK = ("RESOURCE_EXHAUSTED", "No space left on device", "Disk quota exceeded")
+
+
+def _not_a_full_disk_echo(record: logging.LogRecord) -> bool:
+  """absl's and asyncio's log filter: drops the tracebacks of orbax's writer threads and tasks
+  on a full disk (one per array), which ``save`` reports as one RunError."""
+  try:
+    text = record.getMessage()
+  except (TypeError, ValueError):
+    text = str(record.msg)
+  if record.exc_info and record.exc_info[1] is not None:
+    text += str(record.exc_info[1])
+  return not any(s in text for s in _FULL_DISK)
+
+
 def manager(run_dir: Path, read_only: bool = False, which: str = "final"):
   import orbax.checkpoint as ocp
 
   absl_log = logging.getLogger("absl")
   if _not_the_read_only_note not in absl_log.filters:
     absl_log.addFilter(_not_the_read_only_note)
+  for log in (absl_log, logging.getLogger("asyncio")):
+    if _not_a_full_disk_echo not in log.filters:
+      log.addFilter(_not_a_full_disk_echo)
 
   keep = 2 if which == "final" else 1
   # Read only: the options orbax would otherwise override, each with a warning.
@@ -100,11 +119,8 @@ def save_val_best(run_dir: Path, step: int, agent_state, meta: dict) -> None:
     )
     mngr.save(step, args=args, force=True)
     mngr.wait_until_finished()
-  except OSError as e:
-    raise RunError(
-      f"cannot write the validation-best agents {step} under {Path(run_dir) / 'val_best'}: "
-      f"{e.strerror or e}"
-    ) from None
+  except Exception as e:  # noqa: BLE001 - orbax wraps a full disk in a ValueError
+    _raise_write_error(e, f"the validation-best agents {step}", Path(run_dir) / "val_best", step)
   finally:
     mngr.close()
 
@@ -143,6 +159,16 @@ def steps(run_dir: Path, which: str = "final") -> list[int]:
   return sorted((int(p.name) for p in folder.iterdir() if p.name.isdigit()), reverse=True)
 
 
+def steps_aside(run_dir: Path) -> list[int]:
+  """Steps a resume found unreadable and moved to RUN/corrupt_checkpoints/ (``<step>`` or
+  ``<step>-<n>``), newest first."""
+  folder = Path(run_dir) / "corrupt_checkpoints"
+  if not folder.is_dir():
+    return []
+  found = (p.name.split("-")[0] for p in folder.iterdir())
+  return sorted((int(name) for name in found if name.isdigit()), reverse=True)
+
+
 def _items(state, with_data: bool) -> dict:
   items = {
     "agent": serialization.to_state_dict(state.seeds.agent),
@@ -178,37 +204,67 @@ def save(mngr, state, config: Config, extra: dict, with_data: bool, run_dir: Pat
   try:
     mngr.save(step, args=ocp.args.Composite(meta=ocp.args.JsonSave(meta), **args), force=True)
     mngr.wait_until_finished()
-  except OSError as e:
-    raise RunError(
-      f"cannot write checkpoint {step} under {Path(run_dir) / 'checkpoints'}: {e.strerror or e}"
-    ) from None
+  except Exception as e:  # noqa: BLE001 - orbax wraps a full disk in a ValueError
+    _raise_write_error(e, f"checkpoint {step}", Path(run_dir) / "checkpoints", step)
   return step
 
 
-def _read_meta_at(mngr, step: int, run_dir: Path) -> dict:
+def _is_write_error(error: BaseException) -> bool:
+  """An I/O failure (a full disk, a missing or read-only folder), as orbax raises it: an OSError,
+  or tensorstore's RESOURCE_EXHAUSTED and the like inside a ValueError."""
+  text = str(error)
+  return isinstance(error, OSError) or any(s in text for s in (*_FULL_DISK, "PERMISSION_DENIED"))
+
+
+def _raise_write_error(error: BaseException, what: str, folder: Path, step: int):
+  """RunError in one line (the reason and the free space), after removing the partial
+  ``<step>.orbax-checkpoint-tmp*`` folder; ``error`` itself where it is no I/O failure."""
+  if not _is_write_error(error):
+    raise error
+  for partial in folder.glob(f"{step}.orbax-checkpoint-tmp*") if folder.is_dir() else ():
+    shutil.rmtree(partial, ignore_errors=True)
+  from rsdrl.run_folder import write_error_message
+
+  raise RunError(
+    write_error_message(f"{what} under {folder}", folder, error)
+    + "; what was saved before is kept: free space and resume with --resume"
+  ) from None
+
+
+def _read_meta_at(mngr, step: int, run_dir: Path, advice: bool = True) -> dict:
   import orbax.checkpoint as ocp
 
   try:
     meta = mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
   except Exception as e:  # noqa: BLE001 - orbax raises many kinds on a damaged step
-    raise CorruptCheckpoint(_corrupt_message(run_dir, step, e)) from None
-  if not isinstance(meta, dict) or "fingerprint" not in meta:
-    raise CorruptCheckpoint(_corrupt_message(run_dir, step, ValueError("no run metadata")))
-  return meta
+    message = _corrupt_message(run_dir, step, e, advice=advice)
+  else:
+    if isinstance(meta, dict) and "fingerprint" in meta:
+      return meta
+    message = _corrupt_message(run_dir, step, ValueError("no run metadata"), advice=advice)
+  raise CorruptCheckpoint(message)  # outside the except: orbax's error is not kept alive
 
 
-def _corrupt_message(run_dir: Path, step: int, error: Exception, which: str = "final") -> str:
+def _corrupt_message(
+  run_dir: Path, step: int, error: Exception, which: str = "final", advice: bool = True
+) -> str:
+  """One line: the step that cannot be read, the first line of why; with ``advice``, what to do."""
   where = Path(run_dir) / _FOLDERS[which] / str(step)
   first = str(error).strip().splitlines()[0][:200] if str(error).strip() else type(error).__name__
+  if not where.exists():  # removed while read: the trainer keeps its newest steps only
+    return (
+      f"{where} was removed while it was read (the run is training and keeps its newest "
+      "checkpoints only): run again"
+    )
   if which == "val_best":
     return (
       f"the validation-best agents at {where} cannot be read ({first}); the run's checkpoints "
       "are not affected"
     )
-  return (
-    f"checkpoint step {step} at {where} cannot be read ({first}); remove or move that folder to "
-    "resume from an earlier step, or start a new run"
-  )
+  message = f"checkpoint step {step} at {where} cannot be read ({first})"
+  if not advice:
+    return message
+  return message + "; remove or move that folder to resume from an earlier step, or start a new run"
 
 
 def read_meta(run_dir: Path, fallback: bool = False) -> dict | None:
@@ -232,8 +288,14 @@ def read_meta(run_dir: Path, fallback: bool = False) -> dict | None:
     mngr.close()
 
 
-def read_config(run_dir: Path) -> Config:
-  """The config a run was trained with (from its newest checkpoint)."""
+def read_config(run_dir: Path, step: int | None = None) -> Config:
+  """The config a run was trained with (from its newest checkpoint, or that of ``step``)."""
+  if step is not None:
+    mngr = manager(run_dir, read_only=True)
+    try:
+      return Config.from_dict(_read_meta_at(mngr, step, run_dir)["config"])
+    finally:
+      mngr.close()
   meta = read_meta(run_dir)
   if meta is None:
     raise FileNotFoundError(
@@ -266,9 +328,10 @@ def restore(mngr, state, config: Config, sizes, env, run_dir: Path, log: Callabl
   import orbax.checkpoint as ocp
 
   shardings = jax.tree.map(lambda x: x.sharding, state)
+  first = None  # the first step's reason, the one a failure of every step names
   for step in steps(run_dir):
     try:
-      meta = _read_meta_at(mngr, step, run_dir)
+      meta = _read_meta_at(mngr, step, run_dir, advice=False)
       with_data = bool(meta.get("with_data", False))
       template = _items(state, with_data)
       # Shapes, dtypes and the fresh state's shardings: orbax reads each device's slice of the
@@ -278,16 +341,18 @@ def restore(mngr, state, config: Config, sizes, env, run_dir: Path, log: Callabl
       restored = mngr.restore(step, args=ocp.args.Composite(**args))
       break
     except CorruptCheckpoint as e:
-      error = e
+      error = str(e)
     except Exception as e:  # noqa: BLE001
-      error = CorruptCheckpoint(_corrupt_message(run_dir, step, e))
-    aside = Path(run_dir) / "corrupt_checkpoints"
-    aside.mkdir(exist_ok=True)
-    shutil.move(str(Path(run_dir) / "checkpoints" / str(step)), str(aside / str(step)))
+      error = _corrupt_message(run_dir, step, e, advice=False)
+    first = first or error
+    target = _move_aside(run_dir, step)
     mngr.reload()
-    log(f"warning: {error}; moved it to {aside / str(step)} and trying the previous step")
+    log(f"warning: {error}; moved it to {target}, trying the previous step")
   else:
-    raise RunError(f"no readable checkpoint left under {Path(run_dir) / 'checkpoints'}")
+    raise RunError(
+      f"no readable checkpoint left under {Path(run_dir) / 'checkpoints'} ({first}); every step "
+      f"is in {Path(run_dir) / 'corrupt_checkpoints'}: train a new --run"
+    )
   seeds = state.seeds
   loop = restored["loop"]
   iteration = jnp.asarray(loop["iteration"], jnp.int32)
@@ -320,15 +385,60 @@ def restore(mngr, state, config: Config, sizes, env, run_dir: Path, log: Callabl
   return jax.device_put(state, shardings), meta
 
 
-def load_agent(run_dir: Path, env, seed_index: int = 0, which: str = "final"):
+def agent_step(run_dir: Path, which: str) -> int:
+  """The newest step of ``which``'s agents; RunError where there is none that belongs to the
+  newest checkpoint."""
+  if which == "final":
+    found = steps(run_dir)
+    if not found:
+      raise FileNotFoundError(
+        f"no checkpoint under {Path(run_dir) / 'checkpoints'}; train a run first (make train "
+        "RUN=...)"
+      )
+    return found[0]
+  if not steps(run_dir, which):
+    raise RunError(
+      f"{Path(run_dir) / 'val_best'} has no validation-best agents: the run trained with "
+      "val_every=0 or stopped before its first checkpoint"
+    )
+  # Written beside each checkpoint: one of another step belongs to another stretch of the
+  # run (resumed with val_every=0, or cut between the two saves), whose "final" agents differ.
+  saved, newest = steps(run_dir, which)[0], (steps(run_dir) or [None])[0]
+  if saved != newest:
+    raise RunError(
+      f"the validation-best agents under {Path(run_dir) / 'val_best'} are of env step "
+      f"{saved}, the newest checkpoint of {newest}: they do not belong to this checkpoint"
+    )
+  return saved
+
+
+def _move_aside(run_dir: Path, step: int) -> Path:
+  """Moves checkpoint ``step`` to RUN/corrupt_checkpoints/ (``<step>-2`` etc. beside an earlier
+  one of the same step); returns where it went."""
+  aside = Path(run_dir) / "corrupt_checkpoints"
+  aside.mkdir(exist_ok=True)
+  target, n = aside / str(step), 1
+  while target.exists():
+    n += 1
+    target = aside / f"{step}-{n}"
+  shutil.move(str(Path(run_dir) / "checkpoints" / str(step)), str(target))
+  return target
+
+
+def load_agent(
+  run_dir: Path, env, seed_index: int = 0, which: str = "final", step: int | None = None
+):
   """(agent module, agent state of seed ``seed_index``, run config) from a run's newest
-  readable checkpoint (``which="final"``) or its validation-best agents (``"val_best"``).
+  readable checkpoint (``which="final"``) or its validation-best agents (``"val_best"``), or
+  those of env step ``step``: the config and the agent come from that one step, read once.
   ``env``: an env with the run's observation (e.g. its held-out variant)."""
   import orbax.checkpoint as ocp
 
   if which not in WHICH:
     raise ValueError(f"which={which!r} is not valid; expected one of {WHICH}")
-  config = read_config(run_dir)
+  if step is None:
+    step = agent_step(run_dir, which)
+  config = read_config(run_dir, step)
   if not 0 <= seed_index < config.num_seeds:
     raise ValueError(
       f"seed_index {seed_index} out of range: the run trained {config.num_seeds} seed(s)"
@@ -346,32 +456,16 @@ def load_agent(run_dir: Path, env, seed_index: int = 0, which: str = "final"):
     lambda x: jax.ShapeDtypeStruct((config.num_seeds,) + x.shape, x.dtype, sharding=device),
     serialization.to_state_dict(template),
   )
-  if which == "val_best":
-    if not steps(run_dir, which):
-      raise RunError(
-        f"{Path(run_dir) / 'val_best'} has no validation-best agents: the run trained with "
-        "val_every=0 or stopped before its first checkpoint"
-      )
-    # Written beside each checkpoint: one of another step belongs to another stretch of the
-    # run (resumed with val_every=0, or cut between the two saves), whose "final" agents differ.
-    saved, newest = steps(run_dir, which)[0], (steps(run_dir) or [None])[0]
-    if saved != newest:
-      raise RunError(
-        f"the validation-best agents under {Path(run_dir) / 'val_best'} are of env step "
-        f"{saved}, the newest checkpoint of {newest}: they do not belong to this checkpoint"
-      )
   mngr = manager(run_dir, read_only=True, which=which)
   try:
-    step = steps(run_dir, which)[0]
-    try:
-      restored = mngr.restore(
-        step, args=ocp.args.Composite(agent=ocp.args.StandardRestore(stacked))
-      )["agent"]
-    except Exception as e:  # noqa: BLE001
-      raise CorruptCheckpoint(_corrupt_message(run_dir, step, e, which)) from None
+    restored = mngr.restore(step, args=ocp.args.Composite(agent=ocp.args.StandardRestore(stacked)))
+  except Exception as e:  # noqa: BLE001
+    restored, message = None, _corrupt_message(run_dir, step, e, which)
   finally:
     mngr.close()
-  one_seed = jax.tree.map(lambda x: jnp.asarray(x[seed_index]), restored)
+  if restored is None:  # raised outside the except: orbax's error is not kept alive
+    raise CorruptCheckpoint(message)
+  one_seed = jax.tree.map(lambda x: jnp.asarray(x[seed_index]), restored["agent"])
   return agent, serialization.from_state_dict(template, one_seed), config
 
 
@@ -379,6 +473,7 @@ __all__ = [
   "BUFFER_AUTO_BYTES",
   "CorruptCheckpoint",
   "RunError",
+  "agent_step",
   "check_compatible",
   "load_agent",
   "manager",
@@ -390,4 +485,5 @@ __all__ = [
   "save_val_best",
   "saves_data",
   "steps",
+  "steps_aside",
 ]

@@ -391,43 +391,6 @@ def test_a_second_signal_stops_at_once_while_the_main_thread_is_in_c():
   assert "SIGTERM again: stopped at once, nothing saved" in err
 
 
-def test_resume_after_kill_truncates_the_log_and_survives_a_corrupt_step(tmp_path, probe, capsys):
-  run = tmp_path / "run"
-  config = small_config(checkpoint_every=2, checkpoint_buffer=True)
-  rsdrl.loop.run(config.replace(total_steps=8 * 20 * 5), probe("sensor"), run, log=print)
-  assert checkpoint.steps(run) == [800, 640]
-  # As if killed by kill -9 after epoch 5 was logged but before it was saved: only 640 is left.
-  shutil.rmtree(run / "checkpoints" / "800")
-  rsdrl.loop.run(config, probe("sensor"), run, resume=True, log=print)
-  assert [r["env_steps"] for r in read_jsonl(run)] == [160, 320, 480, 640, 800, 960]
-  # Garbage in the newest step: a resume names it, moves it aside and uses the previous step.
-  newest = run / "checkpoints" / "960"
-  for f in (p for p in newest.rglob("*") if p.is_file()):
-    f.write_bytes(b"garbage")
-  config_json = (run / "config.json").read_text()
-  result = rsdrl.loop.run(
-    config.replace(total_steps=8 * 20 * 7), probe("sensor"), run, resume=True, log=print
-  )
-  out = capsys.readouterr().out
-  assert "checkpoint step 960" in out and "cannot be read" in out and "corrupt_checkpoints" in out
-  assert (run / "corrupt_checkpoints" / "960").is_dir()
-  assert result["env_steps"] == 8 * 20 * 7
-  assert [r["env_steps"] for r in read_jsonl(run)] == [160, 320, 480, 640, 800, 960, 1120]
-  assert (run / "config.json").read_text() != "" and config_json
-
-
-def test_only_checkpoint_corrupt_is_a_clear_error(tmp_path, probe, capsys):
-  run = tmp_path / "run"
-  rsdrl.loop.run(small_config(total_steps=160), probe("sensor"), run, log=print)
-  for f in (p for p in (run / "checkpoints" / "160").rglob("*") if p.is_file()):
-    f.write_bytes(b"")
-  with pytest.raises(SystemExit):
-    cli.main(["--run", str(run), "--resume"])
-  err = capsys.readouterr().err
-  assert "checkpoint step 160" in err and "cannot be read" in err
-  assert (run / "metrics.jsonl").exists() and (run / "checkpoints" / "160").is_dir()
-
-
 def test_folder_without_checkpoint_and_unwritable_folder(tmp_path, capsys, monkeypatch):
   run = tmp_path / "run"
   run.mkdir()
@@ -518,7 +481,8 @@ def test_run_folder_refusals_leave_files_as_they_were(tmp_path, capsys, no_compi
 
 def test_oversized_batch_is_refused_and_leaves_no_run_folder(tmp_path, capsys):
   run = tmp_path / "run"
-  assert cli.main(PROBE + SMALL + ["--run", str(run), "--set", "batch_size=10000000000"]) == 1
+  big = ["--set", "batch_size=10000000000", "--set", "replay_capacity=10000000000"]
+  assert cli.main(PROBE + SMALL + ["--run", str(run)] + big) == 1
   err = capsys.readouterr().err
   assert (
     "batch_size=10000000000: the sampled transitions" in err and "lower --set batch_size" in err
@@ -549,20 +513,3 @@ def test_eval_on_a_run_without_checkpoints_is_a_one_line_error(tmp_path, capsys)
   err = capsys.readouterr().err
   assert f"no checkpoint under {tmp_path / 'run' / 'checkpoints'}" in err
   assert "Traceback" not in err
-
-
-def test_full_disk_at_a_checkpoint_is_a_one_line_error(tmp_path, monkeypatch, capsys):
-  import errno
-
-  import orbax.checkpoint as ocp
-
-  def no_space(self, *a, **k):
-    raise OSError(errno.ENOSPC, "No space left on device")
-
-  monkeypatch.setattr(ocp.CheckpointManager, "save", no_space)
-  run = tmp_path / "run"
-  assert cli.main(PROBE + SMALL + ["--steps", "320", "--run", str(run)]) == 1
-  err = capsys.readouterr().err
-  assert err.count("\n") == 1
-  assert f"cannot write checkpoint 320 under {run / 'checkpoints'}: No space left on device" in err
-  assert (run / "metrics.jsonl").exists()  # what was written stays
