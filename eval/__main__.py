@@ -95,8 +95,7 @@ def main(argv=None):
     except ValueError as e:
       parser.error(f"--run {run}: {e}")
     if args.split == "train":  # the run's own layouts, in the fixed evaluation weather
-      overrides = {**dict(config.env_overrides), "obs": config.obs, "randomize_weather": False}
-      env = envs.make(config.env, overrides, wrap=False)
+      env = evaluate.train_map_env(config)
     rows.append((f"{config.algo.upper()} {config.obs} ({Path(run).name})", env, policy, run, step))
 
   results = []

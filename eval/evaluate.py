@@ -43,6 +43,13 @@ def held_out_env(config, validation: bool = False):
   )
 
 
+def train_map_env(config):
+  """The run's own training layouts as a route env: the same fixed routes (starts and lengths
+  from ``route_keys``) on the first training layouts, in the default weather, no auto-reset."""
+  overrides = {**dict(config.env_overrides), "obs": config.obs, "randomize_weather": False}
+  return envs.make(config.env, overrides, wrap=False)
+
+
 def route_keys(num_routes: int = NUM_ROUTES):
   return jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(ROUTE_SEED), i))(
     jnp.arange(num_routes)

@@ -38,8 +38,11 @@ def _kept(state_dict: dict) -> dict:
   return {k: jax.tree.map(np.asarray, v) for k, v in state_dict.items() if k in KEPT}
 
 
-def export(run_dir: Path, path: Path, env, which=checkpoint.WHICH) -> Path:
-  """Writes the seeds' agents of each set in ``which`` that the run has to ``path``."""
+def export(
+  run_dir: Path, path: Path, env, which=checkpoint.WHICH, extra: dict | None = None
+) -> Path:
+  """Writes the seeds' agents of each set in ``which`` that the run has to ``path``, with
+  ``extra`` (JSON-serialisable; ``read_extra`` returns it)."""
   run_dir, path = Path(run_dir), Path(path)
   config = checkpoint.read_config(run_dir)
   sets, steps = {}, {}
@@ -57,6 +60,7 @@ def export(run_dir: Path, path: Path, env, which=checkpoint.WHICH) -> Path:
     "config": json.dumps(config.to_dict()),
     "env_steps": steps,
     "sets": sets,
+    "extra": json.dumps(extra or {}),
   }
   path.parent.mkdir(parents=True, exist_ok=True)
   tmp = path.with_name(path.name + ".tmp")
@@ -79,6 +83,10 @@ def read(path: Path) -> dict:
   return payload
 
 
+def read_extra(path: Path) -> dict:
+  return json.loads(read(path).get("extra", "{}"))
+
+
 def config_of(path: Path) -> Config:
   return Config.from_dict(json.loads(read(path)["config"]))
 
@@ -99,4 +107,4 @@ def load(path: Path, env, seed_index: int = 0, which: str = "final"):
   return agent, serialization.from_state_dict(shapes, state), config
 
 
-__all__ = ["FORMAT", "KEPT", "config_of", "export", "load", "read", "template"]
+__all__ = ["FORMAT", "KEPT", "config_of", "export", "load", "read", "read_extra", "template"]

@@ -195,7 +195,7 @@ def test_small_table_end_to_end(tmp_path):
   for seed in part["eval"]:
     s = seed["summary"]
     assert s["routes"] == 4 and s["goals"] + s["failed"] == 4
-    assert 0 <= s["step_abs_min"] <= s["rmse_mean"] <= s["step_abs_max"] + 1e-6
+    assert s["rmse_mean"] == pytest.approx(np.mean(seed["per_route"]["rmse"]))
     assert seed["best"]["path"] and seed["worst"]["ideal"]
     assert seed["discounted_return"]["discount"] == part["config"]["discount"]
     assert np.isfinite(seed["discounted_return"]["mean"])
@@ -207,7 +207,27 @@ def test_small_table_end_to_end(tmp_path):
     np.testing.assert_allclose(r["sum/lateral_rmse"], r["rmse"], rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(r["sum/route_completion"], r["route_completion"], atol=1e-5)
   md = (out / "table1.md").read_text()
-  assert "SAC Sensor-based" in md and "0.526" in md and "not run" in md
+  # The table's numbers are the parts' numbers: mean and sample std over the seeds.
+  per_seed = [seed["summary"]["rmse_mean"] for seed in part["eval"]]
+  mean, std = np.mean(per_seed), np.std(per_seed, ddof=1)
+  line = next(x for x in md.splitlines() if x.startswith("| SAC Sensor-based |"))
+  assert f"| 0.526 / 0.175 / 0.919 / 0.120 | {mean:.3f} ± {std:.3f} |" in line
+  assert "| DDPG Image-based | 0.752 / 0.240 / 1.379 / 0.173 | not run |" in md
+  # The kept agents score to the same numbers without the run folder, and the training-map
+  # reading is there for both agent sets.
+  agents = out / part["agents"]
+  assert agents.is_file() and agents.stat().st_size < 2**20
+  assert [len(part["train_map"][w]) for w in ("final", "val_best")] == [2, 2]
+  before = json.loads(json.dumps(part))
+  run_dir, hidden = runs / "small/sac-sensor.s0-1", runs / "hidden"
+  run_dir.rename(hidden)  # the run folder is gone while the kept agents are scored
+  table_parts.rescore(protocol.SMALL_PROTOCOL, out, log=logs.append)
+  hidden.rename(run_dir)
+  again = json.loads((out / "parts/sac-sensor.s0-1.json").read_text())
+  assert [s["summary"] for s in again["eval"]] == [s["summary"] for s in before["eval"]]
+  assert again["train_map"] == before["train_map"] and again["scored"]["device"]
+  verdicts = json.loads((out / "table1.json").read_text())["orderings"]
+  assert {o["verdict"] for o in verdicts} == {"not resolved"}  # one row with seeds
   assert "| SAC Sensor-based | 2 |" in md.split("Validation-best agents")[1]
   row = next(r for r in rows if r["row"] == "sac-sensor")
   assert row["seeds"] == 2 and row["routes"] == 8

@@ -5,6 +5,7 @@ the 25 held-out routes and kept as OUT/parts/<part>.json; a done part never runs
     python -m eval.table --time-limit 540            # run pending parts that fit, then report
     python -m eval.table --part sac-fusion.s0        # one part, then report
     python -m eval.table --report                    # only rewrite the report from done parts
+    python -m eval.table --rescore                   # score the kept agents again, no training
     python -m eval.table --small --out /tmp/t1       # the tiny CPU variant (tests, SMALL=1)
 
 A part stopped by --time-limit before its budget is still scored, and marked incomplete in its
@@ -19,7 +20,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from eval.table.parts import Interrupted, run_table
+from eval.table.parts import Interrupted, rescore, run_table
 from eval.table.protocol import (
   PROTOCOLS,
   RESULTS,
@@ -48,6 +49,11 @@ def _parser() -> argparse.ArgumentParser:
   parser.add_argument("--no-extra", action="store_true", help="only the six main rows")
   parser.add_argument("--list", action="store_true", help="list the parts and their status")
   parser.add_argument("--report", action="store_true", help="only rewrite the report")
+  parser.add_argument(
+    "--rescore",
+    action="store_true",
+    help="score the done parts again from their kept agents (OUT/agents/), no training",
+  )
   return parser
 
 
@@ -93,6 +99,9 @@ def main(argv=None) -> int:
         raise ValueError(f"no parts done under {out / 'parts'}: nothing to report")
       check_not_stale(protocol, out, done)
       report(protocol, out)
+      return 0
+    if args.rescore:
+      rescore(protocol, out, args.part)
       return 0
     run_table(
       protocol,

@@ -18,6 +18,7 @@ from eval.curves import read_metrics
 from eval.table.protocol import Part, check_not_stale, load_parts, make_config, parts
 from eval.table.report import report
 from eval.table.scoring import evaluate_run
+from rsdrl import agent_file
 from rsdrl.checkpoint import read_val_best
 from rsdrl.loop import run
 
@@ -100,18 +101,39 @@ def _train(config, part: Part, run_dir: Path, time_limit: float | None, log) -> 
   return result, train_s
 
 
-def _score(run_dir: Path, config, protocol: dict) -> tuple[list[dict], dict | None]:
-  """(per-seed held-out results of the final checkpoint, the validation-best reading or None).
+def _score(source: Path, config, protocol: dict) -> dict:
+  """The part's readings: ``eval`` (per-seed held-out results of the final checkpoint, the
+  protocol's score), ``val_best`` (its validation-best agents on the same routes) and
+  ``train_map`` (both agent sets on 25 routes of the training layouts). ``source``: the run
+  folder or the part's kept-agents file.
 
-  An extra reading, decided before these parts ran: the final checkpoint stays the scored one
-  (`eval`); each seed's validation-best agent is scored on the same held-out routes."""
-  scored = evaluate_run(
-    run_dir, config, protocol, ("final", "val_best") if config.val_every else ("final",)
-  )
-  if not config.val_every:
-    return scored["final"], None
-  meta, _ = read_val_best(run_dir)
-  return scored["final"], {**meta, "eval": scored["val_best"]}
+  The validation-best and training-map readings are extra readings, decided before the parts
+  ran: the final checkpoint on the held-out routes stays the scored one."""
+  which = ("final", "val_best") if config.val_every else ("final",)
+  held_out = evaluate_run(source, config, protocol, which)
+  train_map = evaluate_run(source, config, protocol, which, reading="train_map")
+  out = {"eval": held_out["final"], "train_map": {w: _summaries(train_map[w]) for w in which}}
+  if config.val_every:
+    meta = read_val_best(source)[0] if Path(source).is_dir() else _val_best_meta(source)
+    out["val_best"] = {**meta, "eval": held_out["val_best"]}
+  return out
+
+
+def _summaries(seeds: list[dict]) -> list[dict]:
+  """The per-seed summaries and per-route values of a reading (no traces)."""
+  return [{k: s[k] for k in ("seed_index", "summary", "per_route")} for s in seeds]
+
+
+def _val_best_meta(agents_path: Path) -> dict:
+  return agent_file.read_extra(agents_path)["val_best_meta"]
+
+
+def keep_agents(run_dir: Path, config, out: Path, part: Part) -> Path:
+  """Writes the part's scored agents (each seed's final and validation-best) to
+  OUT/agents/<part>.msgpack, with the validation-best choice."""
+  extra = {"val_best_meta": read_val_best(run_dir)[0]} if config.val_every else {}
+  path = out / "agents" / f"{part.name}.msgpack"
+  return agent_file.export(run_dir, path, evaluate.held_out_env(config), extra=extra)
 
 
 def _log_scores(log, part: Part, payload: dict) -> None:
@@ -139,7 +161,8 @@ def run_part(
   stopped = result["perf"].get("stopped_by")
   complete = stopped is None and episodes_per_seed >= protocol["episodes"] - 1e-9
   start = time.perf_counter()
-  seeds, val_best = _score(run_dir, config, protocol)
+  agents = keep_agents(run_dir, config, out, part)
+  readings = _score(agents, config, protocol)
   payload = {
     "part": part.name,
     "row": part.row.name,
@@ -166,14 +189,43 @@ def run_part(
     "backend": jax.default_backend(),
     "commit": provenance.commit(),
     "curve": curve_rows(run_dir / "metrics.jsonl", config.num_seeds),
-    "eval": seeds,
+    "agents": str(agents.relative_to(out)),
+    **readings,
   }
-  if val_best is not None:
-    payload["val_best"] = val_best
   (out / "parts").mkdir(parents=True, exist_ok=True)
   evaluate.write_json(out / "parts" / f"{part.name}.json", payload)
   _log_scores(log, part, payload)
   return payload
+
+
+def rescore(protocol: dict, out: Path, only: list[str] | None = None, log=print) -> list[dict]:
+  """Scores every done part that has kept agents (OUT/agents/<part>.msgpack) again, from those
+  agents alone: its held-out, validation-best and training-map readings are rewritten in its
+  JSON (with the device and commit that scored them), then the report. No training."""
+  done = load_parts(out)
+  check_not_stale(protocol, out, done)
+  for name, payload in done.items():
+    if only and name not in only and payload["row"] not in only:
+      continue
+    agents = out / payload.get("agents", f"agents/{name}.msgpack")
+    if not agents.is_file():
+      log(f"skipped {name}: no kept agents ({agents})")
+      continue
+    config = agent_file.config_of(agents)
+    start = time.perf_counter()
+    payload.update(_score(agents, config, protocol))
+    payload["scored"] = {
+      "device": jax.devices()[0].device_kind,
+      "commit": provenance.commit(),
+      "seconds": time.perf_counter() - start,
+    }
+    evaluate.write_json(out / "parts" / f"{name}.json", payload)
+    _log_scores(log, _part_named(protocol, name), payload)
+  return report(protocol, out, log=log)
+
+
+def _part_named(protocol: dict, name: str) -> Part:
+  return next(p for p in parts(protocol) if p.name == name)
 
 
 def _todo(protocol: dict, only: list[str] | None, extra: bool) -> list[Part]:

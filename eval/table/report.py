@@ -26,8 +26,10 @@ INCOMPLETE = " (incomplete: stopped before the budget)"
 
 
 def _over_seeds(values) -> dict:
+  """Mean and sample standard deviation (ddof=1; 0 for one seed) over seeds."""
   v = np.asarray(values, np.float64)
-  return {"mean": float(v.mean()), "std": float(v.std()), "per_seed": v.tolist()}
+  std = float(v.std(ddof=1)) if v.size > 1 else 0.0
+  return {"mean": float(v.mean()), "std": std, "per_seed": v.tolist()}
 
 
 def _steps_per_route(seeds: list[dict]) -> dict:
@@ -50,6 +52,21 @@ def _val_best_entry(with_vb: list[dict]) -> dict:
   }
 
 
+def _train_map_entry(with_tm: list[dict]) -> dict:
+  """The training-map reading of the final agents, over the seeds of the parts that have it."""
+  seeds = [s for p in with_tm for s in p["train_map"]["final"]]
+  return {
+    "seeds": len(seeds),
+    "rmse_mean": _over_seeds([s["summary"]["rmse_mean"] for s in seeds]),
+    "held_out_rmse_mean": _over_seeds(
+      [s["summary"]["rmse_mean"] for p in with_tm for s in p["eval"]]
+    ),
+    "failed": int(sum(s["summary"]["failed"] for s in seeds)),
+    "routes": int(sum(s["summary"]["routes"] for s in seeds)),
+    "steps_per_route": _steps_per_route(seeds),
+  }
+
+
 def _row_stats(payloads: list[dict], seeds: list[dict]) -> dict:
   """A row's statistics over the seeds of its done parts."""
   entry = {k: _over_seeds([s["summary"][k] for s in seeds]) for k in STAT_KEYS}
@@ -62,6 +79,9 @@ def _row_stats(payloads: list[dict], seeds: list[dict]) -> dict:
   with_vb = [p for p in payloads if "val_best" in p]
   if with_vb:
     entry["val_best"] = _val_best_entry(with_vb)
+  with_tm = [p for p in payloads if "train_map" in p]
+  if with_tm:
+    entry["train_map"] = _train_map_entry(with_tm)
   entry["devices"] = sorted({p["device"] for p in payloads})
   entry["commits"] = sorted({p["commit"] for p in payloads})
   return entry
@@ -149,11 +169,93 @@ def _val_best_lines(with_vb: list[dict]) -> list[str]:
   return lines
 
 
+def _train_map_lines(with_tm: list[dict]) -> list[str]:
+  lines = [
+    "",
+    (
+      "Training-map reading (the paper's 25 routes on the map its agents trained on): the "
+      "final agents on 25 fixed routes of the training layouts, default weather; beside it the "
+      "same seeds' held-out RMSE (the protocol's score)."
+    ),
+    "",
+    "| Method | Seeds | Held-out: RMSE mean [m] | Training map: RMSE mean [m] | Failed routes "
+    "| Steps per route |",
+    "|" + "---|" * 6,
+  ]
+  for r in with_tm:
+    tm = r["train_map"]
+    label = r["label"] + ("" if r["complete"] else INCOMPLETE)
+    lines.append(
+      f"| {label} | {tm['seeds']} | {_pm(tm['held_out_rmse_mean'])} | {_pm(tm['rmse_mean'])} "
+      f"| {tm['failed']} / {tm['routes']} | {_pm(tm['steps_per_route'], digits=0)} |"
+    )
+  return lines
+
+
+# The paper's orderings by its Table I numbers (lower RMSE first): (better, worse) row names.
+PAPER_ORDERINGS = (
+  ("sac-fusion", "sac-image"),
+  ("sac-fusion", "sac-sensor"),
+  ("ddpg-fusion", "ddpg-image"),
+  ("ddpg-fusion", "ddpg-sensor"),
+  ("sac-fusion", "ddpg-fusion"),
+  ("sac-image", "ddpg-image"),
+  ("sac-sensor", "ddpg-sensor"),
+  ("sac-sensor", "sac-image"),
+  ("ddpg-sensor", "ddpg-image"),
+)
+RESOLVED_MARGIN = 2.0  # sample stds of the seeds between two rows' means
+
+
+def orderings(rows: list[dict]) -> list[dict]:
+  """Each of the paper's orderings against ours: the margin is (worse - better) / the pooled
+  sample std of the two rows' seeds, sqrt((s_a^2 + s_b^2) / 2); "holds" at a margin of at least
+  RESOLVED_MARGIN, "does not hold" at most -RESOLVED_MARGIN, else (or with fewer than 2 seeds
+  in a row) "not resolved"."""
+  by_name = {r["row"]: r for r in rows}
+  out = []
+  for better, worse in PAPER_ORDERINGS:
+    a, b = by_name.get(better, {}), by_name.get(worse, {})
+    entry = {"better": better, "worse": worse, "verdict": "not resolved", "margin": None}
+    if a.get("seeds", 0) >= 2 and b.get("seeds", 0) >= 2:
+      sa, sb = a["rmse_mean"]["std"], b["rmse_mean"]["std"]
+      pooled = float(np.sqrt((sa**2 + sb**2) / 2))
+      diff = b["rmse_mean"]["mean"] - a["rmse_mean"]["mean"]
+      margin = diff / pooled if pooled > 0 else float(np.sign(diff) * np.inf)
+      entry["margin"] = margin
+      if margin >= RESOLVED_MARGIN:
+        entry["verdict"] = "holds"
+      elif margin <= -RESOLVED_MARGIN:
+        entry["verdict"] = "does not hold"
+    entry["seeds"] = (a.get("seeds", 0), b.get("seeds", 0))
+    out.append(entry)
+  return out
+
+
+def _ordering_lines(rows: list[dict]) -> list[str]:
+  lines = [
+    "",
+    "## The paper's orderings (by its Table I numbers) in ours",
+    "",
+    f"Margin: our worse row's mean minus the better one's, in pooled sample stds of the seeds; "
+    f"holds at >= {RESOLVED_MARGIN:g}, does not hold at <= -{RESOLVED_MARGIN:g}, else (or with "
+    "fewer than 2 seeds in a row) not resolved.",
+    "",
+    "| Paper's ordering | Seeds | Margin | In ours |",
+    "|---|---|---|---|",
+  ]
+  for o in orderings(rows):
+    margin = "-" if o["margin"] is None else f"{o['margin']:+.1f}"
+    seeds = f"{o['seeds'][0]}, {o['seeds'][1]}"
+    lines.append(f"| {o['better']} < {o['worse']} | {seeds} | {margin} | {o['verdict']} |")
+  return lines
+
+
 def markdown(protocol: dict, rows: list[dict]) -> str:
   lines = [
     f"# Table I under the `{protocol['name']}` protocol",
     "",
-    "Ours: mean ± std over seeds. RMSE mean: the per-route RMSE of the lateral error, averaged "
+    "Ours: mean ± sample std (ddof=1) over seeds. RMSE mean: the per-route RMSE of the lateral error, averaged "
     f"over the {protocol['eval']['routes']} held-out routes. Min, Max, std: of the absolute "
     "lateral error per step, pooled over the routes (the paper's columns). Failed routes "
     "(no goal) are counted over all seeds and keep their driven steps in every statistic. "
@@ -171,6 +273,10 @@ def markdown(protocol: dict, rows: list[dict]) -> str:
   with_vb = [r for r in rows if r.get("val_best")]
   if with_vb:
     lines += _val_best_lines(with_vb)
+  with_tm = [r for r in rows if r.get("train_map")]
+  if with_tm:
+    lines += _train_map_lines(with_tm)
+  lines += _ordering_lines(rows)
   devices = sorted({d for r in rows for d in r.get("devices", [])})
   commits = sorted({c for r in rows for c in r.get("commits", [])})
   lines += [
@@ -253,6 +359,7 @@ def report(protocol: dict, out: Path, log=print) -> list[dict]:
       "protocol": {k: v for k, v in protocol.items()},
       "rows": rows,
       "returns_at_env_steps": {"env_steps": list(RETURN_MILESTONES), "rows": returns},
+      "orderings": orderings(rows),
       "parts": {
         name: {k: p[k] for k in ("row", "seeds", "complete", "device", "commit", "trained")}
         for name, p in done.items()

@@ -9,7 +9,28 @@ import jax
 import numpy as np
 
 from eval import evaluate
+from rsdrl import agent_file
 from rsdrl.checkpoint import load_agent
+
+READINGS = ("held_out", "train_map")  # the route sets a part is scored on (see ``reading_env``)
+
+
+def reading_env(config, reading: str):
+  """The route env of a reading: "held_out", the 25 held-out layouts (the protocol's score);
+  "train_map", 25 fixed routes of the training layouts (the paper's "routes designated on the
+  map" its agents trained on), both in the default weather."""
+  if reading == "held_out":
+    return evaluate.held_out_env(config)
+  if reading == "train_map":
+    return evaluate.train_map_env(config)
+  raise ValueError(f"unknown reading {reading!r}; valid: {', '.join(READINGS)}")
+
+
+def _load(source: Path, env, seed: int, which: str):
+  """One seed's agent from a run folder or a kept-agents file (``rsdrl.agent_file``)."""
+  if Path(source).is_file():
+    return agent_file.load(source, env, seed, which)
+  return load_agent(source, env, seed, which)
 
 
 def discounted_returns(reward, alive, discounts) -> dict:
@@ -29,7 +50,7 @@ def rollout_seeds(
   which = (which,) if isinstance(which, str) else tuple(which)
   if not which:
     raise ValueError('rollout_seeds needs at least one agent set ("final", "val_best")')
-  loaded = {w: [load_agent(run_dir, env, i, w) for i in range(config.num_seeds)] for w in which}
+  loaded = {w: [_load(run_dir, env, i, w) for i in range(config.num_seeds)] for w in which}
   agent, first, _ = loaded[which[0]][0]
   # Each load builds its own template, whose static fields need not compare equal: stack the
   # leaves into the first seed's structure, the same for every set (so one trace serves all).
@@ -52,13 +73,14 @@ def seed_slice(per_seed: dict, i: int) -> dict:
 
 
 def evaluate_run(
-  run_dir: Path, config, protocol: dict, which: tuple[str, ...] = ("final",)
+  source: Path, config, protocol: dict, which: tuple[str, ...] = ("final",), reading="held_out"
 ) -> dict[str, list[dict]]:
   """Scores every seed of a run's final checkpoint and / or its validation-best agents (the
-  sets in ``which``) on the held-out routes (one compile): ``{which: per-seed results}``."""
-  env = evaluate.held_out_env(config)
+  sets in ``which``; ``source``: the run folder or its kept-agents file) on the routes of
+  ``reading`` (one compile): ``{which: per-seed results}``."""
+  env = reading_env(config, reading)
   per_set = rollout_seeds(
-    run_dir, config, env, protocol["eval"]["routes"], protocol["eval"]["max_steps"], which
+    source, config, env, protocol["eval"]["routes"], protocol["eval"]["max_steps"], which
   )
   return {w: seed_results(per_seed, config) for w, per_seed in per_set.items()}
 
