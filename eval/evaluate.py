@@ -265,6 +265,30 @@ def policy_from_run(run_dir: str | Path, seed_index: int = 0, which: str = "fina
   return policy, config
 
 
+def heldout(make_policy: Callable, params, env=None, routes: int = NUM_ROUTES) -> dict:
+  """The `summarize` dict (RMSE and outcomes) of ``make_policy(params, deterministic=True)`` on
+  the first ``routes`` held-out routes. ``make_policy``: from ``rsdrl.train`` or
+  ``rsdrl.load_policy``, or brax's (its policies' (action, extras) are read too). ``env``: a
+  held-out env, an env name, or None: both built from ``make_policy.config`` (rsdrl's)."""
+  if env is None or isinstance(env, str):
+    config = getattr(make_policy, "config", None)
+    if config is None:
+      raise ValueError(
+        "this make_policy carries no config: pass the held-out env, e.g. "
+        "envs.make(name, {'obs': ...}, held_out=True, wrap=False)"
+      )
+    env = held_out_env(config if env is None else config.replace(env=env))
+  env = getattr(env, "unwrapped", env)  # the routes reset and step the bare env
+  key = jax.random.PRNGKey(0)
+
+  def policy(obs, params):
+    action = make_policy(params, deterministic=True)(obs, key)
+    return action[0] if isinstance(action, tuple) else action
+
+  per_route = jax.device_get(make_rollout(env, policy, routes)(params))
+  return summarize(per_route)
+
+
 def markdown_table(rows: list[tuple[str, dict]]) -> str:
   lines = [
     "| Method | RMSE mean [m] | RMSE min | RMSE max | RMSE std | route completion | goal | lane departure | collision |",

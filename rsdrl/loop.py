@@ -334,12 +334,14 @@ def run(
   eval_env=None,
   val_env=None,
   resume_hint: str = "; resume with --resume",
+  on_record: Callable | None = None,
 ) -> dict:
   """Trains ``config`` on ``env`` (training-wrapped) into ``run_dir``; returns the final metrics.
   The periodic ``eval/*`` metrics come from ``eval_env`` (default: ``env``); with ``val_every``
   the ``val/*`` validations from ``val_env`` (the validation layouts), which choose each seed's
   validation-best agent (``RUN/val_best/``, beside each checkpoint). ``resume_hint`` ends the
-  line logged when a SIGINT / SIGTERM stops the run (``perf["stopped_by"]`` names it)."""
+  line logged when a SIGINT / SIGTERM stops the run (``perf["stopped_by"]`` names it).
+  ``on_record(env_steps, record)`` is called with each record written to ``metrics.jsonl``."""
   run_dir = Path(run_dir)
   if not config.resolved:
     config = presets.resolve(config)
@@ -533,6 +535,8 @@ def run(
               writer.add_scalar(k, v, env_steps)
           jsonl.write(json.dumps({"epoch": epoch_i + 1, "env_steps": env_steps, **record}) + "\n")
           jsonl.flush()
+          if on_record is not None and primary:
+            on_record(env_steps, dict(record))
         if progress is not None:
           progress.update(transitions_per_epoch)
           ret = record.get("train/episode_return")
