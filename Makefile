@@ -23,7 +23,7 @@ OVERRIDES ?=
 # Extra pip extras, e.g. EXTRAS=cuda on a GPU machine.
 EXTRAS ?= $(if $(HAS_GPU),cuda)
 
-.PHONY: help install train test test-fast format format-check eval table bench-env bench bench-gpu bench-plots frames clean
+.PHONY: help install train test test-fast format format-check eval video table bench-env bench bench-gpu bench-plots frames clean
 
 help:  ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | sed 's/:.*## /\t/' | column -t -s $$'\t'
@@ -63,13 +63,18 @@ format-check: $(STAMP)  ## fail if any file is not formatted (CI runs this first
 	$(VENV)/bin/ruff format --check .
 
 # Checked when make reads this file: before the install that the target depends on.
-ifneq ($(filter eval,$(MAKECMDGOALS)),)
+ifneq ($(filter eval video,$(MAKECMDGOALS)),)
 ifeq ($(RUN),)
-$(error make eval needs RUN=<run folder>, e.g. RUN=runs/cpu-sac-sensor)
+$(error make $(filter eval video,$(MAKECMDGOALS)) needs RUN=<run folder>, e.g. RUN=runs/cpu-sac-sensor)
 endif
 endif
 eval: $(STAMP)  ## evaluate a run on the held-out routes: RUN=runs/...
 	$(PY) -m eval --run $(RUN)
+
+AGENT ?= final
+ROUTE ?= 0
+video: $(STAMP)  ## a GIF and an MP4 of a run driving a held-out route -> docs/video/: RUN=runs/... AGENT=final|val_best ROUTE=0
+	$(PY) -m eval.video --run $(RUN) --agent $(AGENT) --route $(ROUTE)
 
 # make table: the parts of Table I still to do (a part whose JSON exists is skipped), then the
 # report. PART=name (repeatable via spaces) picks parts or rows; TIME_LIMIT=seconds bounds the
