@@ -54,10 +54,11 @@ def make_config(
   return presets.resolve(base.replace(**keys))
 
 
-def _envs_of(config: Config, env):
+def _envs_of(config: Config, env, asked_obs: str | None = None):
   """(config, training env, evaluation env, validation env or None) for ``env``: None or a
   spec (registry name or MODULE:NAME) builds them with ``envs.make``; an env object is trained
-  on as given (a bare CarTrack gets the training auto-reset, its held-out variant evaluates)."""
+  on as given (a bare CarTrack gets the training auto-reset, its held-out variant evaluates, and
+  its settings become the config's env keys)."""
   import envs
 
   if env is None or isinstance(env, str):
@@ -71,7 +72,17 @@ def _envs_of(config: Config, env):
   if not isinstance(base, envs.CarTrack):
     return config, env, env, env if config.val_every else None
   if base.config.obs != config.obs:
+    if asked_obs is not None:
+      raise ValueError(f"obs={asked_obs!r}, but the env given has obs={base.config.obs!r}")
     config = config.replace(obs=base.config.obs)
+  # The env's own settings, so that the run's config (and make_policy.config) rebuilds it.
+  default = envs.Config()
+  own = {
+    f.name: getattr(base.config, f.name)
+    for f in dataclasses.fields(base.config)
+    if f.name != "obs" and getattr(base.config, f.name) != getattr(default, f.name)
+  }
+  config = config.replace(env="CarTrack", env_overrides=tuple(sorted(own.items())))
   train_env = env if env is not base else envs.wrap_for_training(env)
 
   def variant(overrides):
@@ -143,8 +154,9 @@ def train(
     or a batch; params: the final agent state (seed 0); metrics: the last epoch's record
     (``metrics.jsonl``'s keys) with ``env_steps`` and ``episodes``.
   Raises ``rsdrl.checkpoint.RunError`` (a one-line reason) or ValueError before compiling."""
+  asked = config_keys.get("obs", config.get("obs") if isinstance(config, Mapping) else None)
   config = make_config(config, protocol, env_overrides, **config_keys)
-  config, train_env, eval_env, val_env = _envs_of(config, env)
+  config, train_env, eval_env, val_env = _envs_of(config, env, asked)
   with tempfile.TemporaryDirectory(prefix="rsdrl-") as tmp:
     folder = Path(run_dir) if run_dir is not None else Path(tmp) / "run"
     return _train_into(

@@ -110,3 +110,11 @@ def test_make_config_applies_protocol_keys_and_preset():
     api.make_config(batchsize=3)
   with pytest.raises(ValueError, match="not both"):
     api.make_config(Config(), protocol="paper")
+
+
+def test_train_refuses_an_env_of_another_obs_before_compiling():
+  import envs
+
+  env = envs.load("CarTrack", config_overrides={"obs": "sensor"})
+  with pytest.raises(ValueError, match="the env given has obs='sensor'"):
+    api.train(env=env, obs="fusion")
