@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import optax
 
 from rsdrl import networks as nets_lib
-from rsdrl.config import COMPUTE_DTYPES
+from rsdrl.config import COMPUTE_DTYPES, CONV_IMPLS
 from rsdrl.replay import Batch
 
 
@@ -32,6 +32,9 @@ class LearnerOptions(NamedTuple):
   flat_optimizer: each network's Adam (and gradient clip) runs on one flat vector of all its
     params (`optax.flatten`) instead of one update per leaf: fewer, larger kernels; the same
     arithmetic per element (the clip's global norm summed in another order).
+  conv_impl: "lax" (``lax.conv_general_dilated``) or "patches" (``networks.conv_patches``:
+    strided slices and one dot_general, the same function to float rounding); under ``vmap``
+    over seeds or critics "patches" is a batched GEMM where "lax" is a grouped convolution.
   """
 
   compute_dtype: str = "float32"
@@ -39,6 +42,7 @@ class LearnerOptions(NamedTuple):
   reuse_critic_features: bool = False
   concat_actor_obs: bool = False
   flat_optimizer: bool = False
+  conv_impl: str = "lax"
 
 
 def learner_options(config) -> LearnerOptions:
@@ -50,6 +54,10 @@ def learner_options(config) -> LearnerOptions:
     raise ValueError(
       f"config key 'compute_dtype' must be one of {', '.join(COMPUTE_DTYPES)}, got "
       f"{opts.compute_dtype!r}"
+    )
+  if opts.conv_impl not in CONV_IMPLS:
+    raise ValueError(
+      f"config key 'conv_impl' must be one of {', '.join(CONV_IMPLS)}, got {opts.conv_impl!r}"
     )
   return opts
 

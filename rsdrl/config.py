@@ -23,6 +23,7 @@ from typing import Optional
 
 ALGOS = ("sac", "ddpg")
 COMPUTE_DTYPES = ("float32", "bfloat16")
+CONV_IMPLS = ("lax", "patches")
 
 # Keys that may change between a checkpoint and its resume: budgets, logging, bookkeeping.
 RESUMABLE_KEYS = frozenset(
@@ -45,7 +46,7 @@ RESUMABLE_KEYS = frozenset(
 
 # Keys added after runs were checkpointed: left out of the fingerprint while at their default, so
 # that those runs (whose configs lack them, i.e. hold the default) still resume.
-LATER_KEYS = frozenset({"flat_optimizer"})
+LATER_KEYS = frozenset({"flat_optimizer", "conv_impl"})
 
 
 def _key(default, doc: str, check: str = "", choices: tuple = ()):
@@ -134,6 +135,12 @@ class Config:
   )
   concat_actor_obs: bool = _key(False, "the actor on obs and next_obs in one batch (exact)")
   flat_optimizer: bool = _key(False, "Adam on one flat vector per network (optax.flatten)")
+  conv_impl: str = _key(
+    "lax",
+    "conv arithmetic: lax (lax.conv_general_dilated) or patches (strided slices and one matrix "
+    "product, which a vmap over seeds or critics batches as a GEMM, not a grouped conv)",
+    choices=CONV_IMPLS,
+  )
 
   # Replay.
   replay_capacity: int | None = _key(None, "replay transitions over all envs of a seed", "pos")

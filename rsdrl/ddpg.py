@@ -53,6 +53,7 @@ def init(key: jax.Array, obs_example, action_size: int, config) -> DDPGState:
     num_critics=1,
     dtype=opts.compute_dtype,
     fused_critics=opts.fused_critics,
+    conv_impl=opts.conv_impl,
   )
   k_actor, k_critic = jax.random.split(key)
   critic_params = networks.critic_init(k_critic, obs_example)

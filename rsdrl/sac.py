@@ -68,6 +68,7 @@ def init(key: jax.Array, obs_example, action_size: int, config) -> SACState:
     num_critics=2,
     dtype=opts.compute_dtype,
     fused_critics=opts.fused_critics,
+    conv_impl=opts.conv_impl,
   )
   k_actor, k_critic = jax.random.split(key)
   critic_params = networks.critic_init(k_critic, obs_example)
