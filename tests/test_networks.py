@@ -1,6 +1,8 @@
 """Residual fusion encoder: feature sizes per obs mode, Eq. (fusion) shortcut, shared encoder, augmentation."""
 
 import functools
+import re
+import types
 
 import flax.linen as nn
 import jax
@@ -8,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rsdrl import networks
+from rsdrl import agent_lib, networks
 from rsdrl.config import Config
 from rsdrl.trainer import jit_once
 
@@ -216,3 +218,149 @@ def test_bf16_compute_keeps_float32_params_and_is_close_to_float32():
   for lo, hi in ((q16, q32), (a16, a32)):
     rel = np.linalg.norm(np.asarray(lo) - np.asarray(hi)) / np.linalg.norm(np.asarray(hi))
     assert 0 < rel < 3e-2, rel
+
+
+def _conv_pair(features, kernel, strides, dtype, **kw):
+  """The flax conv and its ``conv_impl="patches"`` twin, same settings."""
+  kw = dict(padding="SAME", dtype=dtype, param_dtype=jnp.float32) | kw
+  return (
+    nn.Conv(features, kernel, strides=strides, **kw),
+    networks.conv_module("patches")(features, kernel, strides=strides, **kw),
+  )
+
+
+def _assert_same_tree(a, b):
+  assert jax.tree.structure(a) == jax.tree.structure(b)
+  for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+    assert x.shape == y.shape and x.dtype == y.dtype
+    np.testing.assert_array_equal(x, y)
+
+
+def _assert_close(a, b, dtype):
+  """Leaf by leaf; bf16 outputs are rounded to 8 bits, so they may differ by an ulp or two."""
+  tol = dict(rtol=2e-2, atol=2e-2) if dtype == jnp.bfloat16 else dict(rtol=1e-5, atol=1e-5)
+  assert jax.tree.structure(a) == jax.tree.structure(b)
+  for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+    assert x.shape == y.shape and x.dtype == y.dtype
+    np.testing.assert_allclose(np.asarray(x, np.float32), np.asarray(y, np.float32), **tol)
+
+
+def _outputs_and_grads(mods, params, x, cot):
+  """Each module's output and the grads of ``sum(output * cot)`` w.r.t. params and input."""
+
+  def run(mod, params, x):
+    out, vjp = jax.vjp(mod.apply, params, x)
+    return out, vjp(cot.astype(out.dtype))
+
+  return jax.jit(lambda p, x: [run(m, p, x) for m in mods])(params, x)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
+@pytest.mark.parametrize("size", [7, 8])
+@pytest.mark.parametrize("kernel,strides", [((3, 3), 1), ((3, 3), 2), ((1, 1), 2)])
+def test_conv_patches_matches_flax_conv_forward_and_backward(kernel, strides, size, dtype):
+  mods = _conv_pair(5, kernel, strides, dtype)
+  x = jax.random.normal(jax.random.PRNGKey(0), (2, size, size, 3))
+  params = mods[0].init(jax.random.PRNGKey(1), x)
+  # A drop-in: the same param names, shapes and initial values for the same key.
+  _assert_same_tree(mods[1].init(jax.random.PRNGKey(1), x), params)
+  cot = jax.random.normal(jax.random.PRNGKey(2), jax.eval_shape(mods[0].apply, params, x).shape)
+  (out_lax, grads_lax), (out_patches, grads_patches) = _outputs_and_grads(mods, params, x, cot)
+  _assert_close(out_patches, out_lax, dtype)
+  _assert_close(grads_patches, grads_lax, dtype)  # kernel, bias and input
+
+
+@pytest.mark.parametrize("padding,dilation", [("VALID", 1), ("SAME", 2), (((2, 0), (1, 3)), 1)])
+def test_conv_patches_matches_flax_conv_other_paddings(padding, dilation):
+  mods = _conv_pair(4, (3, 2), (2, 1), jnp.float32, padding=padding, kernel_dilation=dilation)
+  x = jax.random.normal(jax.random.PRNGKey(0), (2, 9, 6, 3))
+  params = mods[0].init(jax.random.PRNGKey(1), x)
+  out_lax, out_patches = jax.jit(lambda p: [m.apply(p, x) for m in mods])(params)
+  _assert_close(out_patches, out_lax, jnp.float32)
+
+
+def test_conv_patches_rejects_what_it_does_not_compute():
+  x, k = jnp.zeros((1, 4, 4, 2)), jnp.zeros((3, 3, 2, 2))
+  with pytest.raises(ValueError, match="feature_group_count"):
+    networks.conv_patches(x, k[:, :, :1], (1, 1), "SAME", None, None, ("NHWC", "HWIO", "NHWC"), 2)
+  with pytest.raises(ValueError, match="NHWC"):
+    networks.conv_patches(x, k, (1, 1), "SAME", dimension_numbers=("NCHW", "OIHW", "NCHW"))
+  with pytest.raises(ValueError, match="valid choices: lax, patches"):
+    networks.conv_module("cudnn")
+
+
+def _stablehlo_convs(fn, *args):
+  """Each convolution of ``fn``'s lowered StableHLO as (feature_group_count, batch_group_count)."""
+  text = jax.jit(fn).lower(*args).as_text()
+  ops = re.findall(r"stablehlo\.convolution.*", text)
+  groups = [
+    tuple(
+      int(re.search(f"{g} = (\\d+)", op).group(1))
+      for g in ("feature_group_count", "batch_group_count")
+    )
+    for op in ops
+  ]
+  return groups, text
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
+def test_vmapped_patches_conv_over_seeds_is_a_batched_matmul(dtype):
+  """Over 3 seeds' params (jax.vmap, as the trainer runs seeds): the vmapped flax conv's values
+  and grads, with no grouped convolution in the lowered program, forward or backward."""
+  seeds = 3
+  mods = _conv_pair(6, (3, 3), 2, dtype)
+  x = jax.random.normal(jax.random.PRNGKey(0), (seeds, 2, 7, 7, 4))
+  params = jax.vmap(mods[0].init)(jax.random.split(jax.random.PRNGKey(1), seeds), x)
+  cot = jax.random.normal(jax.random.PRNGKey(2), (seeds, 2, 4, 4, 6))
+
+  def vmapped(mod):
+    def run(params, x, cot):
+      out, vjp = jax.vjp(mod.apply, params, x)
+      return out, vjp(cot.astype(out.dtype))
+
+    return jax.vmap(run)
+
+  (out_lax, grads_lax), (out_patches, grads_patches) = jax.jit(
+    lambda p, x, c: [vmapped(m)(p, x, c) for m in mods]
+  )(params, x, cot)
+  _assert_close(out_patches, out_lax, dtype)
+  _assert_close(grads_patches, grads_lax, dtype)
+  lax_groups, _ = _stablehlo_convs(vmapped(mods[0]), params, x, cot)
+  assert lax_groups and all(g == (seeds, 1) for g in lax_groups)  # what the check detects
+  groups, text = _stablehlo_convs(vmapped(mods[1]), params, x, cot)
+  assert not any(f > 1 or b > 1 for f, b in groups)
+  assert not groups  # no convolution at all: slices, pads and dot_generals
+  dots = re.findall(r"stablehlo\.dot_general.*", text)
+  assert dots and all("batching_dims = [0] x [0]" in d for d in dots)
+
+
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+@pytest.mark.parametrize("mode", ["fusion", "image"])
+def test_encoder_conv_impl_patches_gives_the_flax_conv_features(mode, dtype):
+  obs = make_obs(mode)
+  encoders = [
+    networks.FusionEncoder(
+      obs_mode=mode, block_channels=(4, 8), block_strides=(2, 2), dtype=dtype, conv_impl=impl
+    )
+    for impl in ("lax", "patches")
+  ]
+  params = jit_once(encoders[0].init)(jax.random.PRNGKey(1), obs)
+  _assert_same_tree(jit_once(encoders[1].init)(jax.random.PRNGKey(1), obs), params)
+  f_lax, f_patches = jax.jit(lambda p: [e.apply(p, obs) for e in encoders])(params)
+  _assert_close(f_patches, f_lax, jnp.dtype(dtype))
+
+
+def test_conv_impl_is_a_checked_config_key():
+  config = CONFIG.replace(conv_impl="patches")
+  obs, action = make_obs("fusion"), jax.random.uniform(jax.random.PRNGKey(5), (B, 2))
+  nets = [networks.make_networks("fusion", 2, c, 4, 2) for c in (CONFIG, config)]
+  params = jit_once(nets[0].critic_init)(jax.random.PRNGKey(0), obs)
+  q_lax, q_patches = jax.jit(lambda p: [n.critic_apply(p, obs, action) for n in nets])(params)
+  np.testing.assert_allclose(q_patches, q_lax, rtol=1e-5, atol=1e-5)
+  with pytest.raises(ValueError, match="valid choices: lax, patches"):
+    CONFIG.replace(conv_impl="cudnn")
+  with pytest.raises(ValueError, match="valid choices: lax, patches"):
+    networks.make_networks("fusion", 2, CONFIG, 4, 2, conv_impl="cudnn")
+  with pytest.raises(ValueError, match="'conv_impl' must be one of lax, patches"):
+    agent_lib.learner_options(types.SimpleNamespace(conv_impl="cudnn"))
+  assert agent_lib.learner_options(config).conv_impl == "patches"
