@@ -32,7 +32,7 @@ class LearnerOptions(NamedTuple):
   flat_optimizer: each network's Adam (and gradient clip) runs on one flat vector of all its
     params (`optax.flatten`) instead of one update per leaf: fewer, larger kernels; the same
     arithmetic per element (the clip's global norm summed in another order).
-  conv_impl: "lax" (``lax.conv_general_dilated``) or "patches" (``networks.conv_patches``:
+  conv_impl: "lax" (``lax.conv_general_dilated``) or "patches" (``rsdrl.conv.conv_patches``:
     strided slices and one dot_general, the same function to float rounding); under ``vmap``
     over seeds or critics "patches" is a batched GEMM where "lax" is a grouped convolution.
   """

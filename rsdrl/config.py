@@ -20,7 +20,7 @@ import hashlib
 import json
 import math
 import typing
-from typing import Any, Optional
+from typing import Any
 
 ALGOS = ("sac", "ddpg")
 COMPUTE_DTYPES = ("float32", "bfloat16")

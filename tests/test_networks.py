@@ -10,9 +10,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rsdrl import agent_lib, networks
+from rsdrl import agent_lib, conv, networks
 from rsdrl.config import Config
-from rsdrl.trainer import jit_once
+from rsdrl.cpu import jit_once
 
 B, H, W, S = 3, 8, 8, 16
 
@@ -225,7 +225,7 @@ def _conv_pair(features, kernel, strides, dtype, **kw):
   kw = dict(padding="SAME", dtype=dtype, param_dtype=jnp.float32) | kw
   return (
     nn.Conv(features, kernel, strides=strides, **kw),
-    networks.conv_module("patches")(features, kernel, strides=strides, **kw),
+    conv.conv_module("patches")(features, kernel, strides=strides, **kw),
   )
 
 
@@ -282,11 +282,11 @@ def test_conv_patches_matches_flax_conv_other_paddings(padding, dilation):
 def test_conv_patches_rejects_what_it_does_not_compute():
   x, k = jnp.zeros((1, 4, 4, 2)), jnp.zeros((3, 3, 2, 2))
   with pytest.raises(ValueError, match="feature_group_count"):
-    networks.conv_patches(x, k[:, :, :1], (1, 1), "SAME", None, None, ("NHWC", "HWIO", "NHWC"), 2)
+    conv.conv_patches(x, k[:, :, :1], (1, 1), "SAME", None, None, ("NHWC", "HWIO", "NHWC"), 2)
   with pytest.raises(ValueError, match="NHWC"):
-    networks.conv_patches(x, k, (1, 1), "SAME", dimension_numbers=("NCHW", "OIHW", "NCHW"))
+    conv.conv_patches(x, k, (1, 1), "SAME", dimension_numbers=("NCHW", "OIHW", "NCHW"))
   with pytest.raises(ValueError, match="valid choices: lax, patches"):
-    networks.conv_module("cudnn")
+    conv.conv_module("cudnn")
 
 
 def _stablehlo_convs(fn, *args):
