@@ -6,7 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rsdrl import loop, train
+from rsdrl import cpu, loop
+from rsdrl import trainer as trainer_lib
 from tests import probe_env
 
 NUM_EVAL = 256
@@ -34,10 +35,10 @@ def optimal_policy(obs, info):
 
 
 def train_probe(config, env, epochs=None):
-  trainer = train.make_train(config, env)
+  trainer = trainer_lib.make_train(config, env)
   state = trainer.init(jax.random.PRNGKey(config.seed))
   for _ in range(epochs or trainer.sizes.num_epochs):
-    state, metrics = train.run_epoch(trainer, state)
+    state, metrics = trainer_lib.run_epoch(trainer, state)
   return trainer, state, jax.device_get(metrics)
 
 
@@ -83,14 +84,14 @@ def test_learning_starts_seeds_and_trace_count(tiny_config, probe):
     total_steps=16 * 40,
     total_episodes=budget,
   )
-  trainer = train.make_train(config, probe("sensor"))
+  trainer = trainer_lib.make_train(config, probe("sensor"))
   state = trainer.init(jax.random.PRNGKey(0))
   initial = jax.device_get(state.seeds.agent)
   episodes = jax.device_put(jnp.array([budget, 0], jnp.int32), state.seeds.episodes.sharding)
   state = state.replace(seeds=state.seeds.replace(episodes=episodes))
   grad_steps = []
   for _ in range(4):
-    state, m = train.run_epoch(trainer, state)
+    state, m = trainer_lib.run_epoch(trainer, state)
     grad_steps.append(int(m["train/grad_steps_in_epoch"]))  # shared by the seeds
   assert grad_steps == [0, 5 * 2, 10 * 2, 10 * 2]
   np.testing.assert_array_equal(m["train/grad_steps_kept_in_epoch"], [0, 10 * 2])
@@ -144,10 +145,10 @@ def test_learns_probe_with_fusion(tiny_config, probe, optimum):
 def test_cpu_step_chunk_keeps_cholesky_inline():
   # The car: nv = 12, a 12x12 Cholesky costs 12**3 // 3 = 576 FLOP in jaxlib's heuristic, which
   # goes parallel (and can deadlock a 2-thread pool) from 200,000 FLOP: 347 matrices at most.
-  assert train.cpu_step_chunk(12, 512, 1) == 347
-  assert train.cpu_step_chunk(12, 128, 3) == 115 and 3 * 115 * 576 < 200_000
-  assert train.cpu_step_chunk(12, 64, 3) is None  # 192 matrices: one batch, as before
-  assert train.cpu_step_chunk(None, 10**6, 1) is None  # an env without MJX physics (the probe)
+  assert cpu.cpu_step_chunk(12, 512, 1) == 347
+  assert cpu.cpu_step_chunk(12, 128, 3) == 115 and 3 * 115 * 576 < 200_000
+  assert cpu.cpu_step_chunk(12, 64, 3) is None  # 192 matrices: one batch, as before
+  assert cpu.cpu_step_chunk(None, 10**6, 1) is None  # an env without MJX physics (the probe)
 
 
 def test_batched_matches_vmap_with_small_kernels():
@@ -159,12 +160,12 @@ def test_batched_matches_vmap_with_small_kernels():
   x = jax.random.normal(jax.random.PRNGKey(0), (n, 4, 4))
   tree = {"empty": jnp.zeros((n, 0, 3)), "s": jnp.arange(n, dtype=jnp.float32)}
   want = jax.vmap(fn)(x, tree)
-  got = jax.jit(train.batched(fn, 3))(x, tree)
+  got = jax.jit(cpu.batched(fn, 3))(x, tree)
   assert jax.tree.map(jnp.shape, got) == jax.tree.map(jnp.shape, want)
   for k in want:
     np.testing.assert_allclose(got[k], want[k], rtol=1e-6)
   # Every batched Cholesky the chunked version runs holds at most 3 matrices.
-  jaxpr = jax.make_jaxpr(train.batched(fn, 3))(x, tree)
+  jaxpr = jax.make_jaxpr(cpu.batched(fn, 3))(x, tree)
 
   def chol_batches(jaxpr):
     for eqn in jaxpr.eqns:
@@ -175,7 +176,7 @@ def test_batched_matches_vmap_with_small_kernels():
 
   batches = list(chol_batches(jaxpr.jaxpr))
   assert batches and max(batches) <= 3
-  assert train.batched(fn, None)(x, tree)["chol"].shape == (n, 4, 4)
+  assert cpu.batched(fn, None)(x, tree)["chol"].shape == (n, 4, 4)
 
 
 def test_train_record_means_episode_stats_over_seeds_that_ended_one():
