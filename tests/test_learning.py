@@ -6,7 +6,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rsdrl import loop, train
+from rsdrl import train
+from rsdrl.logs import cache_size, eval_record, train_record
+from rsdrl.val_best import ValBest, resume_val_best
 from tests import probe_env
 
 NUM_EVAL = 256
@@ -109,7 +111,7 @@ def test_learning_starts_seeds_and_trace_count(tiny_config, probe):
   assert leaf.shape[0] == 2 and not np.allclose(leaf[0], leaf[1])
   assert trainer.traces["chunk"] == 1
   # One compiled executable, no silent recompiles (a private jax API: skip loudly without it).
-  executables = loop.cache_size(trainer.chunk)
+  executables = cache_size(trainer.chunk)
   if executables is None:
     pytest.skip("jax no longer has the private jit _cache_size(): check compiles another way")
   assert executables == 1
@@ -186,14 +188,14 @@ def test_train_record_means_episode_stats_over_seeds_that_ended_one():
     "train/episodes_in_epoch": np.array([2.0, 0.0, 1.0]),
     "train/critic_loss": np.array([1.0, 2.0, 3.0]),
   }
-  rec = loop.train_record(metrics, keys)
+  rec = train_record(metrics, keys)
   assert rec == {
     "train/episode_return": 15.0,
     "train/episodes_in_epoch": 1.0,
     "train/critic_loss": 2.0,
   }
   none = {**metrics, "train/episodes_in_epoch": np.zeros(3)}
-  assert "train/episode_return" not in loop.train_record(none, keys)  # no seed ended one
+  assert "train/episode_return" not in train_record(none, keys)  # no seed ended one
 
 
 def test_val_best_keeps_each_seeds_lowest_rmse_with_every_goal_and_resumes(tmp_path):
@@ -209,7 +211,7 @@ def test_val_best_keeps_each_seeds_lowest_rmse_with_every_goal_and_resumes(tmp_p
   def agent(v):
     return {"w": np.full((3, 2), v, np.float32)}
 
-  vb = loop.ValBest(3, val_envs=4)
+  vb = ValBest(3, val_envs=4)
   fresh = vb.agents(agent(0.0))["w"]  # no validation yet: the current agents
   np.testing.assert_array_equal(fresh, 0.0)
   # seed 1 misses a goal, seed 2 leaves an episode unfinished: only seed 0 counts
@@ -227,7 +229,7 @@ def test_val_best_keeps_each_seeds_lowest_rmse_with_every_goal_and_resumes(tmp_p
   assert meta["chosen_at_env_steps"] == [300, 200, 200]
   checkpoint.save_val_best(tmp_path, 300, best, meta)
   state, sizes = ns(seeds=ns(agent=agent(0.0))), ns(num_seeds=3)
-  back = loop._resume_val_best(tmp_path, state, sizes, config, 300, print)
+  back = resume_val_best(tmp_path, state, sizes, config, 300, print)
   assert back.env_steps == [300, 200, 200]
   assert back.score.tolist() == pytest.approx([0.25, 0.2, 0.1])
   np.testing.assert_array_equal(back.agents(agent(5.0))["w"], best["w"])
@@ -239,7 +241,7 @@ def test_val_best_keeps_each_seeds_lowest_rmse_with_every_goal_and_resumes(tmp_p
   ):
     checkpoint.save_val_best(tmp_path, 300, best, meta)  # again after the first move
     logs = []
-    again = loop._resume_val_best(tmp_path, state, sizes, cfg, step, logs.append)
+    again = resume_val_best(tmp_path, state, sizes, cfg, step, logs.append)
     assert np.isinf(again.score).all() and why in logs[0] and "moved them" in logs[0]
     assert not (tmp_path / "val_best").exists()
   assert sorted(p.name for p in (tmp_path / "stale_val_best").iterdir()) == ["300", "300-2"]
@@ -247,11 +249,9 @@ def test_val_best_keeps_each_seeds_lowest_rmse_with_every_goal_and_resumes(tmp_p
 
 def test_eval_record_means_over_seeds_with_an_ended_episode():
   """Hand values: a seed none of whose evaluation episodes ended is null, not zero."""
-  rec = loop.eval_record(
-    {"eval/lateral_rmse": np.array([0.1, 0.0, 0.3]), "eval/episodes": [2, 0, 1]}
-  )
+  rec = eval_record({"eval/lateral_rmse": np.array([0.1, 0.0, 0.3]), "eval/episodes": [2, 0, 1]})
   assert rec["eval/lateral_rmse"] == pytest.approx(0.2) and rec["eval/episodes"] == 1.0
   assert rec["seeds/eval/lateral_rmse"] == [0.1, None, 0.3]
   assert rec["seeds/eval/episodes"] == [2.0, 0.0, 1.0]
-  one = loop.eval_record({"eval/lateral_rmse": np.array([0.0]), "eval/episodes": np.array([0.0])})
+  one = eval_record({"eval/lateral_rmse": np.array([0.0]), "eval/episodes": np.array([0.0])})
   assert one == {"eval/lateral_rmse": 0.0, "eval/episodes": 0.0}  # one seed: no seeds/ keys

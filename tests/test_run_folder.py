@@ -15,6 +15,7 @@ import pytest
 
 import envs
 import rsdrl.loop
+import rsdrl.preflight
 from rsdrl import checkpoint, run_folder
 from rsdrl.checkpoint import RunError
 from train import cli
@@ -100,7 +101,7 @@ def test_a_second_trainer_is_refused_before_compile(tmp_path, capsys, no_compile
       assert f"run folder {run} is in use by another trainer (PID {holder.pid}" in err
     # The lock run() takes, after the command line's checks.
     with pytest.raises(RunError, match="in use by another trainer"):
-      rsdrl.loop.prepare_run_dir(run, resume=True, lock=True)
+      rsdrl.preflight.prepare_run_dir(run, resume=True, lock=True)
   finally:
     holder.kill()  # SIGKILL: the kernel releases the lock
     holder.wait()
@@ -110,7 +111,7 @@ def test_a_second_trainer_is_refused_before_compile(tmp_path, capsys, no_compile
 
 def test_fresh_folders_lock_and_refusals_leave_no_folder(tmp_path):
   run = tmp_path / "new"
-  assert rsdrl.loop.prepare_run_dir(run, resume=False, lock=True) is None
+  assert rsdrl.preflight.prepare_run_dir(run, resume=False, lock=True) is None
   assert run_folder.is_empty(run) and (run / run_folder.LOCK_NAME).read_text().strip() == str(
     os.getpid()
   )

@@ -362,7 +362,7 @@ def test_sigterm_mid_epoch_saves_and_resume_is_exact(tmp_path, probe, monkeypatc
 # another thread and no Python handler runs while it sleeps.
 STUCK = """
 import signal, time
-from rsdrl.loop import StopFlag
+from rsdrl.stop import StopFlag
 with StopFlag():
   signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
   print("ready", flush=True)
@@ -426,7 +426,8 @@ def test_val_every_refusals_before_compiling_and_split_warnings(tmp_path, monkey
   from collections import namedtuple
   from types import SimpleNamespace as ns
 
-  from rsdrl.loop import run, split_warnings
+  from rsdrl.loop import run
+  from rsdrl.preflight import split_warnings
 
   config = small_config(val_every=1, val_envs=4)
   env = envs.make("tests.probe_env:Probe", {"obs": "sensor"})

@@ -248,7 +248,9 @@ def main(argv=None) -> int:
   parser = build_parser()
   args = parser.parse_args(argv)
   config, run_dir = make_config(args, parser)
-  from rsdrl.loop import RunError, prepare_run_dir, run
+  from rsdrl.checkpoint import RunError
+  from rsdrl.loop import run
+  from rsdrl.preflight import prepare_run_dir
 
   try:
     prepare_run_dir(run_dir, args.resume)  # the folder's refusals, before building the envs

@@ -1,0 +1,102 @@
+"""What a run logs: the metrics.jsonl records, TensorBoard, and the finite checks before each
+epoch's record."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rsdrl import run_folder
+from rsdrl.checkpoint import RunError
+
+
+def _all_finite(tree) -> jax.Array:
+  leaves = [x for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.inexact)]
+  return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+
+
+_all_finite_jit = jax.jit(_all_finite)
+
+
+def check_finite(metrics: dict, agent_state, env_steps: int, last_saved) -> None:
+  bad = [k for k, v in metrics.items() if k.startswith("loss/") and not np.all(np.isfinite(v))]
+  if not bad and not bool(_all_finite_jit(agent_state)):
+    bad = ["agent state (parameters / optimiser / temperature)"]
+  if bad:
+    kept = (
+      f"the checkpoint at env step {last_saved} is the last good one"
+      if last_saved is not None
+      else "no checkpoint was written"
+    )
+    raise RunError(
+      f"non-finite {', '.join(bad)} at env step {env_steps}; stopped without saving this "
+      f"state: {kept}"
+    )
+
+
+def train_record(metrics: dict, episode_keys: frozenset) -> dict:
+  """The metrics.jsonl means over the seeds of an epoch's per-seed metrics: a per-episode stat
+  (``episode_keys``) over the seeds that ended an episode this epoch only (a seed with none has
+  zeros there), and left out when no seed ended one."""
+  ended = np.asarray(metrics["train/episodes_in_epoch"]).reshape(-1) > 0
+  record = {}
+  for k, v in metrics.items():
+    v = np.asarray(v).reshape(-1)
+    if k not in episode_keys:
+      record[k] = float(np.mean(v))
+    elif ended.any():
+      record[k] = float(np.mean(v[ended] if v.size == ended.size else v))
+  return record
+
+
+def eval_record(evaluated: dict, prefix: str = "eval") -> dict:
+  """The metrics.jsonl entries of one held-out evaluation (or validation, ``prefix="val"``):
+  (num_seeds,) arrays -> the mean over the seeds and, with several seeds, each seed's value
+  under `seeds/` (null for a seed none of whose evaluation episodes ended, whose zeros would
+  otherwise pull the mean and the band down)."""
+  count = f"{prefix}/episodes"
+  num = np.asarray(next(iter(evaluated.values()))).size
+  ended = np.asarray(evaluated.get(count, np.ones(num))).reshape(-1) > 0
+  record = {}
+  for k, v in evaluated.items():
+    v = np.asarray(v).reshape(-1)
+    keep = ended if ended.any() and k != count else np.ones_like(ended)
+    record[k] = float(np.mean(v[keep]))
+    if v.size > 1:  # per-seed values beside the mean (seed bands, spread)
+      record[f"seeds/{k}"] = [float(x) if e or k == count else None for x, e in zip(v, ended)]
+  return record
+
+
+def open_logs(run_dir: Path, primary: bool, resume: bool, last_saved, log: Callable):
+  """(TensorBoard writer, metrics log) of process 0, the others' write nothing. A resume cuts
+  ``metrics.jsonl`` back to the step it resumes from, and TensorBoard hides the events past it
+  (``purge_step``: a SessionLog START at the next step)."""
+  if not primary:
+    return _NoWriter(), run_folder.MetricsLog(None)
+  from tensorboardX import SummaryWriter
+
+  jsonl_path = run_dir / "metrics.jsonl"
+  run_folder.truncate_metrics(jsonl_path, last_saved or 0, log)
+  purge = (last_saved or 0) + 1 if resume else None
+  return SummaryWriter(str(run_dir / "tb"), purge_step=purge), run_folder.MetricsLog(jsonl_path)
+
+
+class _NoWriter:
+  """The TensorBoard writer of the processes other than 0."""
+
+  def add_scalar(self, *args):
+    pass
+
+  def close(self):
+    pass
+
+
+def cache_size(fn):
+  """Compiled executables of a jitted function (1: no recompiles). A private jax API: None where
+  it is absent (tests that rely on it skip loudly)."""
+  size = getattr(fn, "_cache_size", None)
+  return size() if callable(size) else None
