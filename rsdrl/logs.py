@@ -1,8 +1,10 @@
-"""What a run logs: the metrics.jsonl records, TensorBoard, and the finite checks before each
-epoch's record."""
+"""What a run logs: the metrics.jsonl records, TensorBoard, perf.json, and the finite checks
+before each epoch's record."""
 
 from __future__ import annotations
 
+import socket
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -100,3 +102,59 @@ def cache_size(fn):
   it is absent (tests that rely on it skip loudly)."""
   size = getattr(fn, "_cache_size", None)
   return size() if callable(size) else None
+
+
+class Throughput:
+  """The chunk times of a run (the first chunk, its compile, apart from the steady ones after it)
+  and the ``perf.json`` they give."""
+
+  def __init__(self):
+    self.t_loop = time.perf_counter()
+    self.t_steady, self.steady_env, self.steady_grad, self.compile_s = 0.0, 0, 0, None
+    self.total_env, self.total_grad = 0, 0
+
+  def add(self, seconds: float, env: int, grad: int) -> None:
+    """One chunk of ``env`` env steps and ``grad`` gradient steps that took ``seconds``."""
+    if self.compile_s is None:
+      self.compile_s = seconds
+    else:
+      self.t_steady, self.steady_env, self.steady_grad = (
+        self.t_steady + seconds,
+        self.steady_env + env,
+        self.steady_grad + grad,
+      )
+    self.total_env, self.total_grad = self.total_env + env, self.total_grad + grad
+
+  def perf(self, trainer, stopped_by) -> dict:
+    """The run's throughput, the sizes it ran at and where it ran (``perf.json``)."""
+    wall = time.perf_counter() - self.t_loop
+    sizes = trainer.sizes
+    t_steady, total_env, total_grad = self.t_steady, self.total_env, self.total_grad
+    return {
+      "env_sps": self.steady_env / t_steady if t_steady else total_env / wall,
+      "grad_sps": self.steady_grad / t_steady if t_steady else total_grad / wall,
+      # Transitions through the learner per second: what data parallelism multiplies (a gradient
+      # step on D devices takes a D times larger global batch at the same per-device settings).
+      "grad_sample_sps": (self.steady_grad / t_steady if t_steady else total_grad / wall)
+      * sizes.batch_size,
+      "env_sps_incl_compile": total_env / wall,
+      "grad_sps_incl_compile": total_grad / wall,
+      "first_chunk_s": self.compile_s,
+      "wall_s": wall,
+      "env_steps": total_env,
+      "grad_steps": total_grad,
+      "num_envs": sizes.num_envs,
+      "num_seeds": sizes.num_seeds,
+      "chunk_steps": sizes.chunk_steps,
+      "env_chunk": sizes.env_chunk,
+      "replay_bytes": sizes.replay_bytes,
+      "env_state_bytes": sizes.env_state_bytes,
+      "device": trainer.mesh.devices.flat[0].device_kind,
+      "num_devices": sizes.num_devices,
+      "num_processes": jax.process_count(),
+      "backend": jax.default_backend(),
+      "host": socket.gethostname(),
+      "stopped_by": stopped_by,
+      "chunk_traces": trainer.traces["chunk"],
+      "chunk_executables": cache_size(trainer.chunk),
+    }

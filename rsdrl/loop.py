@@ -17,7 +17,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -28,7 +27,7 @@ import numpy as np
 from rsdrl import checkpoint, presets, run_folder
 from rsdrl.checkpoint import RunError
 from rsdrl.config import Config
-from rsdrl.logs import cache_size, check_finite, eval_record, open_logs, train_record
+from rsdrl.logs import Throughput, check_finite, eval_record, open_logs, train_record
 from rsdrl.preflight import (
   check_episode_budget,
   check_val_env,
@@ -62,6 +61,38 @@ def run(
   run_dir = Path(run_dir)
   if not config.resolved:
     config = presets.resolve(config)
+  trainer, meta = _setup(config, env, run_dir, resume, log, eval_env, val_env)
+  training = _Run(config, run_dir, trainer, log, log_debug, resume_hint, on_record)
+  meta = training.restore(meta, resume, env)
+  sizes = trainer.sizes
+  start_epoch = int(training.state.iteration) // sizes.steps_per_epoch
+  if start_epoch >= sizes.num_epochs:  # before config.json: a finished run is left as it was
+    training.mngr.close()
+    log(
+      f"{run_dir} already finished at env step {training.last_saved}; raise --steps to continue it"
+    )
+    return {
+      "env_steps": training.last_saved,
+      "episodes": int(np.sum(training.state.seeds.episodes)),
+      "perf": None,
+      "metrics": {},
+    }
+  if training.primary:  # after the resume checks: a refused resume leaves the folder as it was
+    (run_dir / "config.json").write_text(json.dumps(config.to_dict(), indent=2))
+  perf = training.epochs(start_epoch, meta, resume).perf(trainer, training.stopped_by)
+  if training.primary:
+    (run_dir / "perf.json").write_text(json.dumps(perf, indent=2))
+  return {
+    "env_steps": int(training.state.iteration) * sizes.num_envs,
+    "episodes": training.episodes,
+    "perf": perf,
+    "metrics": training.record,
+  }
+
+
+def _setup(config: Config, env, run_dir: Path, resume: bool, log: Callable, eval_env, val_env):
+  """The refusals and warnings before anything is compiled, then the trainer: (trainer, the
+  checkpoint meta to resume from or None)."""
   check_val_env(config, val_env)
   for warning in split_warnings(config, env, val_env):
     log(f"warning: {warning}")
@@ -95,208 +126,223 @@ def run(
       f"({config.learning_starts:,}): the run makes no gradient step (raise --steps, or "
       "--set learning_starts=N)"
     )
-  with_data = checkpoint.saves_data(config, sizes.replay_bytes)
-  mngr = checkpoint.manager(run_dir)
-  state = trainer.init(jax.random.PRNGKey(config.seed))
-  last_saved = None
-  val_best = ValBest(sizes.num_seeds, config.val_envs) if config.val_every else None
+  return trainer, meta
 
-  def save(epoch: int, extra=None) -> int:
-    step = save_checkpoint(mngr, state, config, episodes, epoch, with_data, run_dir, extra)
-    if val_best is not None:
-      agents = val_best.agents(state.seeds.agent)
-      checkpoint.save_val_best(run_dir, step, agents, val_best.meta(config))
+
+class _Run:
+  """One run once its trainer is built: the trainer state, its checkpoints, and what the epochs
+  carry from one to the next (the last record, the episode count, the evaluation key)."""
+
+  def __init__(self, config, run_dir, trainer, log, log_debug, resume_hint, on_record):
+    self.config, self.run_dir, self.trainer, self.sizes = config, run_dir, trainer, trainer.sizes
+    self.log, self.log_debug, self.resume_hint, self.on_record = (
+      log,
+      log_debug,
+      resume_hint,
+      on_record,
+    )
+    self.primary = jax.process_index() == 0
+    self.with_data = checkpoint.saves_data(config, self.sizes.replay_bytes)
+    self.mngr = checkpoint.manager(run_dir)
+    self.state = trainer.init(jax.random.PRNGKey(config.seed))
+    self.last_saved = None
+    self.val_best = ValBest(self.sizes.num_seeds, config.val_envs) if config.val_every else None
+    self.chunks_per_epoch = self.sizes.steps_per_epoch // self.sizes.chunk_steps
+    self.transitions_per_epoch = self.sizes.num_envs * self.sizes.steps_per_epoch
+    self.episodes = None  # the seeds' episodes at the last epoch's end, counted as epochs start
+    self.record: dict = {}
+    self.stopped_by = None
+
+  def save(self, epoch: int, extra=None) -> int:
+    """A checkpoint of the state, and the validation-best agents beside it; returns its step."""
+    step = save_checkpoint(
+      self.mngr, self.state, self.config, self.episodes, epoch, self.with_data, self.run_dir, extra
+    )
+    if self.val_best is not None:
+      agents = self.val_best.agents(self.state.seeds.agent)
+      checkpoint.save_val_best(self.run_dir, step, agents, self.val_best.meta(self.config))
     return step
 
-  if meta is not None:
-    state, meta = checkpoint.restore(mngr, state, config, sizes, env, run_dir, log=log)
+  def restore(self, meta: dict | None, resume: bool, env) -> dict | None:
+    """The state of the checkpoint that ``meta`` names (None: a fresh start); returns the meta of
+    the checkpoint restored."""
+    if meta is not None:
+      config, run_dir = self.config, self.run_dir
+      self.state, meta = checkpoint.restore(
+        self.mngr, self.state, config, self.sizes, env, run_dir, log=self.log
+      )
+      try:
+        check_episode_budget(config, meta, np.asarray(self.state.seeds.episodes))
+      except RunError:
+        self.mngr.close()
+        raise
+      self.last_saved = int(self.state.iteration) * self.sizes.num_envs
+      self.log(f"resumed {run_dir} at env step {self.last_saved}")
+      if config.val_every:
+        self.val_best = resume_val_best(
+          run_dir, self.state, self.sizes, config, self.last_saved, self.log
+        )
+    elif resume:
+      self.log(f"{self.run_dir} has no checkpoint yet: starting from the beginning")
+    return meta
+
+  def epochs(self, start_epoch: int, meta: dict | None, resume: bool) -> Throughput:
+    """Trains from ``start_epoch`` until the last epoch, the episode budget or a stop request,
+    with the logs open throughout; returns the chunk times."""
+    config = self.config
+    self.writer, self.jsonl = open_logs(
+      self.run_dir, self.primary, resume, self.last_saved, self.log
+    )
+    self.eval_key = jax.random.PRNGKey(config.seed + 1_000_003)
+    for _ in range(start_epoch // config.eval_every if config.eval_every else 0):
+      self.eval_key, _ = jax.random.split(self.eval_key)  # the evaluations before the resume point
+    self.progress = self._progress_bar(start_epoch)
+    # Sums of the chunks of a partly done epoch (a stop inside an epoch saves them).
+    partial = [_from_json(c) for c in (meta or {}).get("partial_chunks", [])]
+    self.throughput = Throughput()
+    self.episodes = int(np.sum(jax.device_get(self.state.seeds.episodes)))
     try:
-      check_episode_budget(config, meta, np.asarray(state.seeds.episodes))
-    except RunError:
-      mngr.close()
-      raise
-    last_saved = int(state.iteration) * sizes.num_envs
-    log(f"resumed {run_dir} at env step {last_saved}")
-    if config.val_every:
-      val_best = resume_val_best(run_dir, state, sizes, config, last_saved, log)
-  elif resume:
-    log(f"{run_dir} has no checkpoint yet: starting from the beginning")
-  transitions_per_epoch = sizes.num_envs * sizes.steps_per_epoch
-  start_epoch = int(state.iteration) // sizes.steps_per_epoch
-  if start_epoch >= sizes.num_epochs:  # before config.json: a finished run is left as it was
-    mngr.close()
-    log(f"{run_dir} already finished at env step {last_saved}; raise --steps to continue it")
-    return {
-      "env_steps": last_saved,
-      "episodes": int(np.sum(state.seeds.episodes)),
-      "perf": None,
-      "metrics": {},
-    }
-  if primary:  # after the resume checks: a refused resume leaves the folder as it was
-    (run_dir / "config.json").write_text(json.dumps(config.to_dict(), indent=2))
-  writer, jsonl = open_logs(run_dir, primary, resume, last_saved, log)
-  eval_key = jax.random.PRNGKey(config.seed + 1_000_003)
-  for _ in range(start_epoch // config.eval_every if config.eval_every else 0):
-    eval_key, _ = jax.random.split(eval_key)  # the evaluations before the resume point
-  progress = None
-  if config.progress and primary:
+      with StopFlag() as stop:
+        for epoch_i in range(start_epoch, self.sizes.num_epochs):
+          chunks, partial = partial, []
+          if self._epoch(epoch_i, chunks, stop):
+            break
+    finally:
+      if self.progress is not None:
+        self.progress.close()
+      self.jsonl.close()
+      self.writer.close()
+      self.mngr.close()
+    return self.throughput
+
+  def _progress_bar(self, start_epoch: int):
+    if not (self.config.progress and self.primary):
+      return None
     from tqdm import tqdm
 
-    progress = tqdm(
-      total=sizes.num_epochs * transitions_per_epoch,
-      initial=start_epoch * transitions_per_epoch,
+    return tqdm(
+      total=self.sizes.num_epochs * self.transitions_per_epoch,
+      initial=start_epoch * self.transitions_per_epoch,
       unit="step",
       unit_scale=True,
       dynamic_ncols=True,
     )
-  chunks_per_epoch = sizes.steps_per_epoch // sizes.chunk_steps
-  chunk_env = sizes.chunk_steps * sizes.num_envs * sizes.num_seeds
-  # Sums of the chunks of a partly done epoch (a stop inside an epoch saves them).
-  partial = [_from_json(c) for c in (meta or {}).get("partial_chunks", [])]
-  t_loop = time.perf_counter()
-  t_steady, steady_env, steady_grad, compile_s = 0.0, 0, 0, None
-  total_env, total_grad = 0, 0
-  record: dict = {}
-  stopped_by = None
-  episodes = int(np.sum(jax.device_get(state.seeds.episodes)))
-  try:
-    with StopFlag() as stop:
-      for epoch_i in range(start_epoch, sizes.num_epochs):
-        t0 = time.perf_counter()
-        chunks, partial = partial, []
-        resumed_chunks = len(chunks)  # run before a stop inside this epoch, not timed here
-        while len(chunks) < chunks_per_epoch and stop.agreed() is None:
-          t_chunk = time.perf_counter()
-          state, sums = trainer.chunk(state)
-          sums = jax.device_get(sums)
-          seconds = time.perf_counter() - t_chunk
-          grad = int(sums["learned"]) * sizes.updates_per_step * sizes.num_seeds
-          if compile_s is None:
-            compile_s = seconds
-          else:
-            t_steady, steady_env, steady_grad = (
-              t_steady + seconds,
-              steady_env + chunk_env,
-              steady_grad + grad,
-            )
-          total_env, total_grad = total_env + chunk_env, total_grad + grad
-          chunks.append(sums)
-        dt = time.perf_counter() - t0
-        env_steps = int(state.iteration) * sizes.num_envs
-        log_debug(f"epoch {epoch_i + 1}: {dt:.2f}s, traces {trainer.traces['chunk']}")
-        if len(chunks) < chunks_per_epoch:
-          # Stopped inside an epoch: save the state and the epoch's sums so far, log nothing.
-          check_finite({}, state.seeds.agent, env_steps, last_saved)
-          stopped_by = signal.Signals(stop.signum).name
-          last_saved = save(epoch_i, {"partial_chunks": [_to_json(c) for c in chunks]})
-          log(
-            f"\n{stopped_by}: saved a checkpoint at env step {env_steps} in {run_dir}{resume_hint}"
-          )
-          break
-        metrics_host = epoch_metrics(chunks, sizes.updates_per_step)
-        grad = int(np.sum(metrics_host["train/grad_steps_in_epoch"])) * sizes.num_seeds
-        check_finite(metrics_host, state.seeds.agent, env_steps, last_saved)
-        per_seed_episodes = np.asarray(jax.device_get(state.seeds.episodes))
-        episodes = int(np.sum(per_seed_episodes))
-        record = train_record(metrics_host, trainer.episode_keys)
-        timed = (chunks_per_epoch - resumed_chunks) / chunks_per_epoch  # of this epoch's work
-        record.update(
-          {
-            "perf/env_sps": timed * transitions_per_epoch * sizes.num_seeds / dt,
-            "perf/grad_sps": timed * grad / dt,
-            "train/episodes": episodes,
-            "train/env_steps": env_steps,
-          }
-        )
-        if sizes.num_seeds > 1 and "train/episode_return" in metrics_host:
-          # Per-seed curves: null where a seed finished no episode this epoch.
-          ended = np.asarray(metrics_host["train/episodes_in_epoch"]) > 0
-          returns = np.asarray(metrics_host["train/episode_return"])
-          record["seeds/train/episodes"] = per_seed_episodes.tolist()
-          record["seeds/train/episode_return"] = [
-            float(v) if e else None for v, e in zip(returns, ended)
-          ]
-        enough = bool(config.total_episodes) and per_seed_episodes.min() >= config.total_episodes
-        last = epoch_i + 1 == sizes.num_epochs or enough
-        if config.eval_every and (epoch_i + 1) % config.eval_every == 0:
-          eval_key, k = jax.random.split(eval_key)
-          record.update(eval_record(jax.device_get(trainer.evaluate(state, k))))
-        if val_best is not None and ((epoch_i + 1) % config.val_every == 0 or last):
-          validated = jax.device_get(trainer.validate(state))
-          val_best.update(validated, state.seeds.agent, env_steps)
-          record.update(eval_record(validated, "val"))
-        if (epoch_i + 1) % config.log_every == 0 or epoch_i + 1 == sizes.num_epochs:
-          for k, v in record.items():
-            if not k.startswith("seeds/"):
-              writer.add_scalar(k, v, env_steps)
-          jsonl.append({"epoch": epoch_i + 1, "env_steps": env_steps, **record})
-          if on_record is not None and primary:
-            on_record(env_steps, dict(record))
-        if progress is not None:
-          progress.update(transitions_per_epoch)
-          ret = record.get("train/episode_return")
-          progress.set_postfix(
-            sps=f"{record['perf/env_sps']:.0f}",
-            episodes=episodes,
-            ret="-" if ret is None else f"{ret:.2f}",
-          )
-        every = config.checkpoint_every and (epoch_i + 1) % config.checkpoint_every == 0
-        stopping = stop.agreed() is not None
-        if stopping or last or every:
-          last_saved = save(epoch_i + 1)
-        if stopping:
-          stopped_by = signal.Signals(stop.signum).name
-          log(
-            f"\n{stopped_by}: saved a checkpoint at env step {env_steps} in {run_dir}{resume_hint}"
-          )
-          break
-        if enough:
-          log(f"every seed finished {config.total_episodes} episodes at env step {env_steps}")
-          break
-  finally:
-    if progress is not None:
-      progress.close()
-    jsonl.close()
-    writer.close()
-    mngr.close()
-  wall = time.perf_counter() - t_loop
-  dev = trainer.mesh.devices.flat[0]
-  perf = {
-    "env_sps": steady_env / t_steady if t_steady else total_env / wall,
-    "grad_sps": steady_grad / t_steady if t_steady else total_grad / wall,
-    # Transitions through the learner per second: what data parallelism multiplies (a gradient
-    # step on D devices takes a D times larger global batch at the same per-device settings).
-    "grad_sample_sps": (steady_grad / t_steady if t_steady else total_grad / wall)
-    * sizes.batch_size,
-    "env_sps_incl_compile": total_env / wall,
-    "grad_sps_incl_compile": total_grad / wall,
-    "first_chunk_s": compile_s,
-    "wall_s": wall,
-    "env_steps": total_env,
-    "grad_steps": total_grad,
-    "num_envs": sizes.num_envs,
-    "num_seeds": sizes.num_seeds,
-    "chunk_steps": sizes.chunk_steps,
-    "env_chunk": sizes.env_chunk,
-    "replay_bytes": sizes.replay_bytes,
-    "env_state_bytes": sizes.env_state_bytes,
-    "device": dev.device_kind,
-    "num_devices": sizes.num_devices,
-    "num_processes": jax.process_count(),
-    "backend": jax.default_backend(),
-    "host": socket.gethostname(),
-    "stopped_by": stopped_by,
-    "chunk_traces": trainer.traces["chunk"],
-    "chunk_executables": cache_size(trainer.chunk),
-  }
-  if primary:
-    (run_dir / "perf.json").write_text(json.dumps(perf, indent=2))
-  return {
-    "env_steps": int(state.iteration) * sizes.num_envs,
-    "episodes": episodes,
-    "perf": perf,
-    "metrics": record,
-  }
+
+  def _epoch(self, epoch_i: int, chunks: list, stop: StopFlag) -> bool:
+    """One epoch after the ``chunks`` a stop inside it left: its chunks, record, evaluation,
+    validation, logs and checkpoint. True: the run stops after it."""
+    config = self.config
+    t0 = time.perf_counter()
+    resumed_chunks = len(chunks)  # run before a stop inside this epoch, not timed here
+    self._chunks(chunks, stop)
+    dt = time.perf_counter() - t0
+    env_steps = int(self.state.iteration) * self.sizes.num_envs
+    self.log_debug(f"epoch {epoch_i + 1}: {dt:.2f}s, traces {self.trainer.traces['chunk']}")
+    if len(chunks) < self.chunks_per_epoch:
+      # Stopped inside an epoch: save the state and the epoch's sums so far, log nothing.
+      check_finite({}, self.state.seeds.agent, env_steps, self.last_saved)
+      self.last_saved = self.save(epoch_i, {"partial_chunks": [_to_json(c) for c in chunks]})
+      self._stopped(stop, env_steps)
+      return True
+    per_seed_episodes = self._train_record(chunks, dt, resumed_chunks, env_steps)
+    enough = bool(config.total_episodes) and per_seed_episodes.min() >= config.total_episodes
+    last = epoch_i + 1 == self.sizes.num_epochs or enough
+    self._evaluate(epoch_i, last, env_steps)
+    self._write(epoch_i, env_steps)
+    every = config.checkpoint_every and (epoch_i + 1) % config.checkpoint_every == 0
+    stopping = stop.agreed() is not None
+    if stopping or last or every:
+      self.last_saved = self.save(epoch_i + 1)
+    if stopping:
+      self._stopped(stop, env_steps)
+      return True
+    if enough:
+      self.log(f"every seed finished {config.total_episodes} episodes at env step {env_steps}")
+      return True
+    return False
+
+  def _chunks(self, chunks: list, stop: StopFlag) -> None:
+    """Runs chunks, their sums appended to ``chunks``, until the epoch is whole or a stop is
+    agreed."""
+    sizes = self.sizes
+    chunk_env = sizes.chunk_steps * sizes.num_envs * sizes.num_seeds
+    while len(chunks) < self.chunks_per_epoch and stop.agreed() is None:
+      t_chunk = time.perf_counter()
+      self.state, sums = self.trainer.chunk(self.state)
+      sums = jax.device_get(sums)
+      seconds = time.perf_counter() - t_chunk
+      grad = int(sums["learned"]) * sizes.updates_per_step * sizes.num_seeds
+      self.throughput.add(seconds, chunk_env, grad)
+      chunks.append(sums)
+
+  def _train_record(self, chunks: list, dt: float, resumed_chunks: int, env_steps: int):
+    """The finite checks, then the whole epoch's training record (``self.record``); returns each
+    seed's episodes."""
+    sizes = self.sizes
+    metrics_host = epoch_metrics(chunks, sizes.updates_per_step)
+    grad = int(np.sum(metrics_host["train/grad_steps_in_epoch"])) * sizes.num_seeds
+    check_finite(metrics_host, self.state.seeds.agent, env_steps, self.last_saved)
+    per_seed_episodes = np.asarray(jax.device_get(self.state.seeds.episodes))
+    self.episodes = int(np.sum(per_seed_episodes))
+    record = train_record(metrics_host, self.trainer.episode_keys)
+    timed = (self.chunks_per_epoch - resumed_chunks) / self.chunks_per_epoch  # of this epoch
+    record.update(
+      {
+        "perf/env_sps": timed * self.transitions_per_epoch * sizes.num_seeds / dt,
+        "perf/grad_sps": timed * grad / dt,
+        "train/episodes": self.episodes,
+        "train/env_steps": env_steps,
+      }
+    )
+    if sizes.num_seeds > 1 and "train/episode_return" in metrics_host:
+      # Per-seed curves: null where a seed finished no episode this epoch.
+      ended = np.asarray(metrics_host["train/episodes_in_epoch"]) > 0
+      returns = np.asarray(metrics_host["train/episode_return"])
+      record["seeds/train/episodes"] = per_seed_episodes.tolist()
+      record["seeds/train/episode_return"] = [
+        float(v) if e else None for v, e in zip(returns, ended)
+      ]
+    self.record = record
+    return per_seed_episodes
+
+  def _evaluate(self, epoch_i: int, last: bool, env_steps: int) -> None:
+    """The held-out evaluation and the validation due after this epoch, into ``self.record``."""
+    config, record = self.config, self.record
+    if config.eval_every and (epoch_i + 1) % config.eval_every == 0:
+      self.eval_key, k = jax.random.split(self.eval_key)
+      record.update(eval_record(jax.device_get(self.trainer.evaluate(self.state, k))))
+    if self.val_best is not None and ((epoch_i + 1) % config.val_every == 0 or last):
+      validated = jax.device_get(self.trainer.validate(self.state))
+      self.val_best.update(validated, self.state.seeds.agent, env_steps)
+      record.update(eval_record(validated, "val"))
+
+  def _write(self, epoch_i: int, env_steps: int) -> None:
+    """The epoch's record to TensorBoard, ``metrics.jsonl`` and ``on_record`` where due; the
+    progress bar."""
+    record = self.record
+    if (epoch_i + 1) % self.config.log_every == 0 or epoch_i + 1 == self.sizes.num_epochs:
+      for k, v in record.items():
+        if not k.startswith("seeds/"):
+          self.writer.add_scalar(k, v, env_steps)
+      self.jsonl.append({"epoch": epoch_i + 1, "env_steps": env_steps, **record})
+      if self.on_record is not None and self.primary:
+        self.on_record(env_steps, dict(record))
+    if self.progress is not None:
+      self.progress.update(self.transitions_per_epoch)
+      ret = record.get("train/episode_return")
+      self.progress.set_postfix(
+        sps=f"{record['perf/env_sps']:.0f}",
+        episodes=self.episodes,
+        ret="-" if ret is None else f"{ret:.2f}",
+      )
+
+  def _stopped(self, stop: StopFlag, env_steps: int) -> None:
+    """Names the signal that stopped the run (``perf["stopped_by"]``) in the log."""
+    self.stopped_by = signal.Signals(stop.signum).name
+    self.log(
+      f"\n{self.stopped_by}: saved a checkpoint at env step {env_steps} in "
+      f"{self.run_dir}{self.resume_hint}"
+    )
 
 
 def save_checkpoint(mngr, state, config, episodes, epoch, with_data, run_dir, extra=None) -> int:
