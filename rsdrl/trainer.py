@@ -243,6 +243,54 @@ def _make_evaluate(agent, config, sizes, e_env, e_chunk, m, prefix, same_episode
   return evaluate
 
 
+def _make_chunk(config: Config, sizes: Sizes, env_step, updates, traces: dict):
+  """``chunk(state) -> (state, sums)``: ``chunk_steps`` iterations of every seed's env step and,
+  once learning has started, its updates; counts its traces in ``traces["chunk"]``."""
+
+  def chunk(state: TrainState):
+    """``chunk_steps`` iterations; returns sums (per seed) that ``epoch_metrics`` combines."""
+    traces["chunk"] += 1  # Python side effect: runs once per trace, never per call
+    vupdates = jax.vmap(updates)
+    loss_shape = jax.eval_shape(vupdates, state.seeds)[1]
+
+    def skip(seeds):
+      return seeds, jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), loss_shape)
+
+    def body(carry, _):
+      seeds, it = carry
+      seeds, stats = jax.vmap(env_step, in_axes=(0, None))(seeds, it)
+      learn = it >= state.learn_from
+      updated, losses = jax.lax.cond(learn, vupdates, skip, seeds)
+      applied = jnp.broadcast_to(learn, seeds.episodes.shape).astype(jnp.float32)
+      if config.total_episodes:
+        # A seed that has finished its episode budget keeps its agent as it was then, while the
+        # slowest seed finishes: every seed is scored on the data of its own budget.
+        keep = seeds.episodes >= config.total_episodes  # (num_seeds,)
+        agent = jax.tree.map(
+          lambda old, new: jnp.where(keep.reshape((-1,) + (1,) * (new.ndim - 1)), old, new),
+          seeds.agent,
+          updated.agent,
+        )
+        updated = updated.replace(agent=agent)
+        applied = applied * (1.0 - keep)
+      return (updated, it + 1), (stats, losses, learn, applied)
+
+    (seeds, it), ((sums, counts), losses, learned, applied) = jax.lax.scan(
+      body, (state.seeds, state.iteration), None, length=sizes.chunk_steps
+    )
+    out = {
+      "episode_sums": jax.tree.map(lambda v: v.sum(0), sums),  # (num_seeds,) each
+      "episodes": counts.sum(0),  # (num_seeds,)
+      # Losses of the updates each seed kept (not those a seed past its budget discards).
+      "loss_sums": {k: (v * applied).sum(0) for k, v in losses.items()},
+      "applied": applied.sum(0),  # (num_seeds,) iterations whose updates the seed kept
+      "learned": learned.sum(),  # () iterations with gradient steps computed
+    }
+    return TrainState(seeds, it, state.learn_from), out
+
+  return chunk
+
+
 def make_train(
   config: Config,
   env,
@@ -300,47 +348,7 @@ def make_train(
   env_step = _make_env_step(agent, step_envs, sizes)
   updates = _make_updates(agent, sizes, by_batch)
   traces = {"chunk": 0}
-
-  def chunk(state: TrainState):
-    """``chunk_steps`` iterations; returns sums (per seed) that ``epoch_metrics`` combines."""
-    traces["chunk"] += 1  # Python side effect: runs once per trace, never per call
-    vupdates = jax.vmap(updates)
-    loss_shape = jax.eval_shape(vupdates, state.seeds)[1]
-
-    def skip(seeds):
-      return seeds, jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), loss_shape)
-
-    def body(carry, _):
-      seeds, it = carry
-      seeds, stats = jax.vmap(env_step, in_axes=(0, None))(seeds, it)
-      learn = it >= state.learn_from
-      updated, losses = jax.lax.cond(learn, vupdates, skip, seeds)
-      applied = jnp.broadcast_to(learn, seeds.episodes.shape).astype(jnp.float32)
-      if config.total_episodes:
-        # A seed that has finished its episode budget keeps its agent as it was then, while the
-        # slowest seed finishes: every seed is scored on the data of its own budget.
-        keep = seeds.episodes >= config.total_episodes  # (num_seeds,)
-        agent = jax.tree.map(
-          lambda old, new: jnp.where(keep.reshape((-1,) + (1,) * (new.ndim - 1)), old, new),
-          seeds.agent,
-          updated.agent,
-        )
-        updated = updated.replace(agent=agent)
-        applied = applied * (1.0 - keep)
-      return (updated, it + 1), (stats, losses, learn, applied)
-
-    (seeds, it), ((sums, counts), losses, learned, applied) = jax.lax.scan(
-      body, (state.seeds, state.iteration), None, length=sizes.chunk_steps
-    )
-    out = {
-      "episode_sums": jax.tree.map(lambda v: v.sum(0), sums),  # (num_seeds,) each
-      "episodes": counts.sum(0),  # (num_seeds,)
-      # Losses of the updates each seed kept (not those a seed past its budget discards).
-      "loss_sums": {k: (v * applied).sum(0) for k, v in losses.items()},
-      "applied": applied.sum(0),  # (num_seeds,) iterations whose updates the seed kept
-      "learned": learned.sum(),  # () iterations with gradient steps computed
-    }
-    return TrainState(seeds, it, state.learn_from), out
+  chunk = _make_chunk(config, sizes, env_step, updates, traces)
 
   def make_evaluate(e_env, m: int, prefix: str, same_episodes: bool):
     e_chunk = env_chunk(e_env, m)
