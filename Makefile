@@ -65,13 +65,19 @@ format-check: $(STAMP)  ## fail if any file is not formatted (CI runs this first
 	$(VENV)/bin/ruff format --check .
 
 # Checked when make reads this file: before the install that the target depends on.
-ifneq ($(filter eval video,$(MAKECMDGOALS)),)
+AGENTS ?=
+ifneq ($(filter eval,$(MAKECMDGOALS)),)
+ifeq ($(RUN)$(AGENTS),)
+$(error make eval needs RUN=<run folder> or AGENTS=<kept-agents file>, e.g. RUN=runs/cpu-sac-sensor or AGENTS=docs/results/table1/agents/sac-fusion.s2.msgpack)
+endif
+endif
+ifneq ($(filter video,$(MAKECMDGOALS)),)
 ifeq ($(RUN),)
-$(error make $(filter eval video,$(MAKECMDGOALS)) needs RUN=<run folder>, e.g. RUN=runs/cpu-sac-sensor)
+$(error make video needs RUN=<run folder>, e.g. RUN=runs/cpu-sac-sensor)
 endif
 endif
-eval: $(STAMP)  ## evaluate a run on the held-out routes: RUN=runs/...
-	$(PY) -m eval --run $(RUN)
+eval: $(STAMP)  ## evaluate on the held-out routes: RUN=runs/... or AGENTS=docs/results/table1/agents/<part>.msgpack
+	$(PY) -m eval $(if $(RUN),--run $(RUN)) $(if $(AGENTS),--agents $(AGENTS))
 
 AGENT ?= final
 ROUTE ?= 0

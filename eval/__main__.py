@@ -2,6 +2,7 @@
 
     python -m eval --run runs/CarTrack-sac-sensor-seed0-...   # writes RUN/eval.json
     python -m eval --run A --run B --reference --table docs/results/table1.md
+    python -m eval --agents docs/results/table1/agents/<part>.msgpack   # kept agents, no run folder
 
 Routes, metrics and the table are described in eval/evaluate.py.
 """
@@ -9,6 +10,7 @@ Routes, metrics and the table are described in eval/evaluate.py.
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import time
 from pathlib import Path
@@ -16,15 +18,25 @@ from pathlib import Path
 import jax
 
 import envs
-
 from eval import evaluate
+from eval.provenance import output_problem, write_atomic
+from rsdrl import agent_file, checkpoint
+from rsdrl.run_folder import write_error_message
 
 
-def main(argv=None):
+def _parser() -> argparse.ArgumentParser:
   parser = argparse.ArgumentParser(
     prog="python -m eval", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
   )
   parser.add_argument("--run", action="append", default=[], help="run folder (repeatable)")
+  parser.add_argument(
+    "--agents",
+    action="append",
+    default=[],
+    metavar="FILE",
+    help="a kept-agents file (e.g. docs/results/table1/agents/<part>.msgpack; repeatable): "
+    "every seed's agent is scored",
+  )
   parser.add_argument(
     "--reference", action="store_true", help="also evaluate the pure-pursuit lane keeper"
   )
@@ -53,14 +65,15 @@ def main(argv=None):
     help="write each run's eval JSON to DIR/<run folder name>/ instead of into the run folder "
     "(e.g. for a read-only, archived run)",
   )
-  args = parser.parse_args(argv)
-  if not args.run and not args.reference:
-    parser.error("nothing to evaluate: give --run RUN (repeatable) and/or --reference")
+  return parser
+
+
+def _check_args(parser, args) -> None:
+  """Refuses bad arguments and unwritable outputs before anything is compiled."""
+  if not args.run and not args.agents and not args.reference:
+    parser.error("nothing to evaluate: give --run RUN, --agents FILE and/or --reference")
   if args.routes <= 0:
     parser.error(f"--routes must be positive, got {args.routes}")
-  from eval.provenance import output_problem, write_atomic
-  from rsdrl import checkpoint
-
   for flag, path in (("--table", args.table), ("--json", args.json)):
     if path and (problem := output_problem(path)):
       parser.error(f"{flag} {path}: {problem}")
@@ -78,6 +91,16 @@ def main(argv=None):
         "write it elsewhere"
       )
 
+
+def _route_env(config, split: str):
+  env = evaluate.held_out_env(config)
+  evaluate.check_routes(env)
+  # The run's own layouts, in the fixed evaluation weather.
+  return evaluate.train_map_env(config) if split == "train" else env
+
+
+def _rows(parser, args) -> list[tuple]:
+  """(name, env, policy, run folder or None, checkpoint step) of everything to score."""
   rows = []
   if args.reference:
     env = envs.make("CarTrack", {"obs": "sensor"}, held_out=True, wrap=False)
@@ -87,23 +110,43 @@ def main(argv=None):
       # One step, read once: a run still training saves newer ones while this one is scored.
       step = checkpoint.agent_step(Path(run), args.agent)
       policy, config = evaluate.policy_from_run(run, which=args.agent, step=step)
+      env = _route_env(config, args.split)
     except (checkpoint.RunError, FileNotFoundError, ValueError) as e:
       parser.error(f"--run {run}: {e}")
-    env = evaluate.held_out_env(config)
-    try:
-      evaluate.check_routes(env)
-    except ValueError as e:
-      parser.error(f"--run {run}: {e}")
-    if args.split == "train":  # the run's own layouts, in the fixed evaluation weather
-      env = evaluate.train_map_env(config)
     rows.append((f"{config.algo.upper()} {config.obs} ({Path(run).name})", env, policy, run, step))
+  for path in args.agents:
+    try:
+      config = agent_file.config_of(path)
+      env = _route_env(config, args.split)
+      for i in range(config.num_seeds):
+        agent, state, _ = agent_file.load(path, env, i, args.agent)
+        policy = functools.partial(_act, agent, state)
+        name = f"{config.algo.upper()} {config.obs} ({Path(path).stem}, seed {config.seed + i})"
+        rows.append((name, env, policy, None, None))
+    except (FileNotFoundError, ValueError) as e:
+      parser.error(f"--agents {path}: {e}")
+  return rows
 
+
+def _act(agent, state, obs):
+  return agent.act(state, obs, jax.random.PRNGKey(0), deterministic=True)
+
+
+def _score(env, policy, routes: int) -> tuple[dict, dict]:
+  start = time.perf_counter()
+  per_route = jax.device_get(evaluate.make_rollout(env, policy, routes)())
+  summary = evaluate.summarize(per_route)
+  summary["seconds"] = time.perf_counter() - start
+  return summary, per_route
+
+
+def main(argv=None):
+  parser = _parser()
+  args = parser.parse_args(argv)
+  _check_args(parser, args)
   results = []
-  for name, env, policy, run, step in rows:
-    start = time.perf_counter()
-    per_route = jax.device_get(evaluate.make_rollout(env, policy, args.routes)())
-    summary = evaluate.summarize(per_route)
-    summary["seconds"] = time.perf_counter() - start
+  for name, env, policy, run, step in _rows(parser, args):
+    summary, per_route = _score(env, policy, args.routes)
     results.append((name, summary))
     print(
       f"{name}: RMSE {summary['rmse_mean']:.3f} m (min {summary['rmse_min']:.3f}, max "
@@ -112,42 +155,31 @@ def main(argv=None):
     )
     if run is not None:
       folder = Path(args.out) / Path(run).resolve().name if args.out else Path(run)
-      _write(
-        parser,
-        evaluate.write_json,
-        folder
-        / (
-          ("eval" if args.split == "held-out" else "eval_train")
-          + ("_val_best" if args.agent == "val_best" else "")
-          + ".json"
-        ),
-        {
-          "summary": summary,
-          "per_route": {k: v.tolist() for k, v in per_route.items()},
-          "routes": args.routes,
-          "split": args.split,
-          "agent": args.agent,
-          # The env step of the checkpoint scored: a later resume makes this file stale.
-          "checkpoint_step": step,
-          "device": str(jax.devices()[0]),
-        },
-      )
+      name = "eval" if args.split == "held-out" else "eval_train"
+      name += "_val_best" if args.agent == "val_best" else ""
+      payload = {
+        "summary": summary,
+        "per_route": {k: v.tolist() for k, v in per_route.items()},
+        "routes": args.routes,
+        "split": args.split,
+        "agent": args.agent,
+        # The env step of the checkpoint scored: a later resume makes this file stale.
+        "checkpoint_step": step,
+        "device": str(jax.devices()[0]),
+      }
+      _write(parser, evaluate.write_json, folder / f"{name}.json", payload)
   if args.table:
     _write(parser, write_atomic, args.table, evaluate.markdown_table(results))
     print(f"wrote {args.table}")
   if args.json:
+    rows = [{"name": n, **s} for n, s in results]
     _write(
-      parser,
-      evaluate.write_json,
-      Path(args.json),
-      {"rows": [{"name": n, **s} for n, s in results], "device": str(jax.devices()[0])},
+      parser, evaluate.write_json, Path(args.json), {"rows": rows, "device": str(jax.devices()[0])}
     )
 
 
 def _write(parser, write, path, payload) -> None:
   """``write(path, payload)``, its folder created; a failure (a full disk) is a one-line error."""
-  from rsdrl.run_folder import write_error_message
-
   try:
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     write(path, payload)
