@@ -48,6 +48,17 @@ def tiny_config():
 
 
 @pytest.fixture
+def no_compile(monkeypatch):
+  """Fails the test if anything reaches make_train (i.e. tracing / compiling)."""
+  import rsdrl.loop
+
+  def boom(*a, **k):
+    raise AssertionError("make_train was reached")
+
+  monkeypatch.setattr(rsdrl.loop, "make_train", boom)
+
+
+@pytest.fixture
 def probe():
   """``probe(obs) -> training-wrapped probe env``."""
   return lambda obs="sensor", **kw: probe_env.wrap_for_training(

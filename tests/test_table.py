@@ -226,6 +226,13 @@ def test_small_table_end_to_end(tmp_path):
   again = json.loads((out / "parts/sac-sensor.s0-1.json").read_text())
   assert [s["summary"] for s in again["eval"]] == [s["summary"] for s in before["eval"]]
   assert again["train_map"] == before["train_map"] and again["scored"]["device"]
+  # `python -m eval --agents` scores the same kept agents, one row per seed.
+  from eval.__main__ import main as eval_main
+
+  eval_main(["--agents", str(agents), "--routes", "4", "--json", str(tmp_path / "kept.json")])
+  kept = json.loads((tmp_path / "kept.json").read_text())["rows"]
+  assert [r["routes"] for r in kept] == [4, 4] and kept[0]["rmse_mean"] != kept[1]["rmse_mean"]
+  assert all(np.isfinite(r["rmse_mean"]) for r in kept)
   verdicts = json.loads((out / "table1.json").read_text())["orderings"]
   assert {o["verdict"] for o in verdicts} == {"not resolved"}  # one row with seeds
   assert "| SAC Sensor-based | 2 |" in md.split("Validation-best agents")[1]

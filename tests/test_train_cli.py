@@ -20,42 +20,10 @@ from rsdrl import checkpoint, sac
 from rsdrl.checkpoint import RunError
 from rsdrl.config import Config, parse_overrides
 import envs
+from tests.cli_args import PROBE, SMALL
 from train import cli
 
 ROOT = Path(__file__).resolve().parents[1]
-PROBE = ["--env", "tests.probe_env:Probe", "--obs", "sensor", "--num-envs", "8"]
-SMALL = [
-  "--set",
-  "steps_per_epoch=20",
-  "--set",
-  "learning_starts=64",
-  "--set",
-  "hidden_sizes=16,16",
-  "--set",
-  "batch_size=32",
-  "--set",
-  "replay_capacity=2000",
-  "--set",
-  "progress=false",
-  "--set",
-  "checkpoint_every=2",
-  "--set",
-  "eval_every=4",
-  "--set",
-  "eval_steps=12",
-  "--set",
-  "eval_envs=4",
-]
-
-
-@pytest.fixture
-def no_compile(monkeypatch):
-  """Fails the test if anything reaches make_train (i.e. tracing / compiling)."""
-
-  def boom(*a, **k):
-    raise AssertionError("make_train was reached")
-
-  monkeypatch.setattr(rsdrl.loop, "make_train", boom)
 
 
 @pytest.mark.parametrize(
