@@ -14,6 +14,7 @@ the picture only (``--image-size``); an agent with one sees the size it was trai
 from __future__ import annotations
 
 import argparse
+import functools
 from pathlib import Path
 
 import jax
@@ -42,7 +43,7 @@ def episode(make_policy, params, route: int = 0, max_steps: int | None = None, i
   step = jax.jit(env.step)
   policy = jax.jit(make_policy(params, deterministic=True))
   pick = {"fusion": lambda o: o, "image": lambda o: o["image"], "sensor": lambda o: o["sensor"]}
-  measure = jax.jit(_measure)
+  measure = jax.jit(functools.partial(_measure, env))
   rows = []
   for t in range(max_steps or env.config.episode_length):
     rows.append(jax.device_get(measure(state)))
@@ -65,17 +66,15 @@ def episode(make_policy, params, route: int = 0, max_steps: int | None = None, i
   return out
 
 
-def _measure(state) -> dict:
+def _measure(env, state) -> dict:
   """One step's picture and numbers (jitted in ``episode``)."""
-  from eval.evaluate import _lateral_offset
-
   w, x, y, z = state.pipeline_state.qpos[3:7]
   return {
     "image": state.obs["image"][..., :3],
-    "position": state.pipeline_state.qpos[0:2],
+    "position": env.position(state),
     "yaw": jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)),
     "speed": jnp.linalg.norm(state.pipeline_state.qvel[0:2]),
-    "lateral": _lateral_offset(state),
+    "lateral": env.lateral_offset(state),
     "reward": state.reward,
   }
 

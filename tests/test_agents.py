@@ -338,7 +338,9 @@ def test_keys_added_later_keep_old_fingerprints():
   from rsdrl import config as config_lib
 
   d = {k: v for k, v in CONFIG.to_dict().items() if k not in config_lib.RESUMABLE_KEYS}
-  del d["flat_optimizer"]
+  for key in ("flat_optimizer", "conv_impl"):
+    del d[key]
   old = hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
   assert CONFIG.fingerprint() == old
   assert CONFIG.replace(flat_optimizer=True).fingerprint() != old
+  assert CONFIG.replace(conv_impl="patches").fingerprint() != old
