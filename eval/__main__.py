@@ -20,7 +20,7 @@ import jax
 import envs
 from eval import evaluate
 from eval.provenance import output_problem, write_atomic
-from rsdrl import agent_file, checkpoint
+from rsdrl import agent_file, agent_load, checkpoint
 from rsdrl.run_folder import write_error_message
 
 
@@ -108,7 +108,7 @@ def _rows(parser, args) -> list[tuple]:
   for run in args.run:
     try:
       # One step, read once: a run still training saves newer ones while this one is scored.
-      step = checkpoint.agent_step(Path(run), args.agent)
+      step = agent_load.agent_step(Path(run), args.agent)
       policy, config = evaluate.policy_from_run(run, which=args.agent, step=step)
       env = _route_env(config, args.split)
     except (checkpoint.RunError, FileNotFoundError, ValueError) as e:

@@ -274,12 +274,12 @@ def policy_from_run(
   """(deterministic batched policy, run config) from the latest checkpoint of a run, or from
   its validation-best agent (``which="val_best"``); ``step``: of that env step (the config and
   the agent both come from it)."""
-  from rsdrl import checkpoint
+  from rsdrl import agent_load, checkpoint
 
   if step is None:
-    step = checkpoint.agent_step(Path(run_dir), which)
+    step = agent_load.agent_step(Path(run_dir), which)
   config = checkpoint.read_config(Path(run_dir), step)
-  agent_module, agent_state, config = checkpoint.load_agent(
+  agent_module, agent_state, config = agent_load.load_agent(
     Path(run_dir), held_out_env(config), seed_index, which, step
   )
 

@@ -4,7 +4,7 @@
 set ("final": the newest checkpoint; "val_best": the validation-best agents), every seed's
 actor and critic parameters, temperature and step. Target networks and optimiser states are
 left out: a kept agent acts and is scored, it does not resume training. ``load(path, env)``
-returns what ``rsdrl.checkpoint.load_agent`` returns.
+returns what ``rsdrl.agent_load.load_agent`` returns.
 """
 
 from __future__ import annotations
@@ -17,21 +17,11 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
-from rsdrl import agents, checkpoint
+from rsdrl import agent_load, checkpoint
 from rsdrl.config import Config
 
 FORMAT = "rsdrl-agents/1"
 KEPT = ("actor_params", "critic_params", "log_alpha", "step")  # what ``act`` reads, and the step
-
-
-def template(config: Config, env):
-  """The agent state's structure and shapes for ``config`` on ``env`` (nothing is computed)."""
-  obs_shape = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs
-  obs_example = jax.tree.map(lambda x: jnp.zeros((1,) + x.shape, x.dtype), obs_shape)
-  agent = agents.get(config.algo)
-  return agent, jax.eval_shape(
-    lambda key: agent.init(key, obs_example, env.action_size, config), jax.random.PRNGKey(0)
-  )
 
 
 def _kept(state_dict: dict) -> dict:
@@ -49,7 +39,7 @@ def export(
   for w in which:
     if w == "val_best" and not checkpoint.steps(run_dir, w):
       continue
-    seeds = [checkpoint.load_agent(run_dir, env, i, w)[1] for i in range(config.num_seeds)]
+    seeds = [agent_load.load_agent(run_dir, env, i, w)[1] for i in range(config.num_seeds)]
     dicts = [_kept(serialization.to_state_dict(s)) for s in seeds]
     sets[w] = jax.tree.map(lambda *x: np.stack(x), *dicts)
     steps[w] = checkpoint.steps(run_dir, w)[0]
@@ -100,11 +90,11 @@ def load(path: Path, env, seed_index: int = 0, which: str = "final"):
     raise ValueError(f"{path} has no {which!r} agents; it has {', '.join(payload['sets'])}")
   if not 0 <= seed_index < config.num_seeds:
     raise ValueError(f"seed_index {seed_index} out of range: {path} has {config.num_seeds} seed(s)")
-  agent, shapes = template(config, env)
+  agent, shapes = agent_load.template(config, env)
   state = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), serialization.to_state_dict(shapes))
   kept = jax.tree.map(lambda x: jnp.asarray(x[seed_index]), payload["sets"][which])
   state.update(kept)
   return agent, serialization.from_state_dict(shapes, state), config
 
 
-__all__ = ["FORMAT", "KEPT", "config_of", "export", "load", "read", "read_extra", "template"]
+__all__ = ["FORMAT", "KEPT", "config_of", "export", "load", "read", "read_extra"]

@@ -119,12 +119,12 @@ def load_policy(run_dir: str | os.PathLike, which: str = "final", seed_index: in
   import jax
 
   import envs
-  from rsdrl import checkpoint
+  from rsdrl import agent_load, checkpoint
 
   config = checkpoint.read_config(Path(run_dir))
   overrides = {**dict(config.env_overrides), "obs": config.obs}
   env = envs.make(config.env, overrides, held_out=True, wrap=False)
-  agent, params, config = checkpoint.load_agent(Path(run_dir), env, seed_index, which)
+  agent, params, config = agent_load.load_agent(Path(run_dir), env, seed_index, which)
   obs_spec = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs
   return policy_factory(agent, config, obs_spec), params
 
@@ -167,7 +167,7 @@ def train(
 def _train_into(config, train_env, eval_env, val_env, folder, progress_fn, resume, log, temp):
   import jax
 
-  from rsdrl import checkpoint, loop
+  from rsdrl import agent_load, loop
 
   result = loop.run(
     config,
@@ -180,7 +180,7 @@ def _train_into(config, train_env, eval_env, val_env, folder, progress_fn, resum
     on_record=progress_fn,
     resume_hint="" if temp else "; resume with rsdrl.train(..., resume=True)",
   )
-  agent, params, config = checkpoint.load_agent(folder, eval_env)
+  agent, params, config = agent_load.load_agent(folder, eval_env)
   obs_spec = jax.eval_shape(eval_env.reset, jax.random.PRNGKey(0)).obs
   metrics = {**result["metrics"], "env_steps": result["env_steps"], "episodes": result["episodes"]}
   return policy_factory(agent, config, obs_spec), params, metrics

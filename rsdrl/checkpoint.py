@@ -3,7 +3,7 @@
 A checkpoint (``RUN/checkpoints/<env_steps>/``) holds up to four orbax items:
 
 * ``meta`` (JSON): the run's config, its fingerprint, the iteration and episode counts;
-* ``agent``: the agent state of every seed (what ``load_agent`` reads);
+* ``agent``: the agent state of every seed (what ``rsdrl.agent_load.load_agent`` reads);
 * ``loop``: the loop's keys and counters;
 * ``data`` (when the config's ``checkpoint_buffer`` resolves to True): the env batch, the replay
   buffer and the per-env episode tallies, so that a resumed run continues exactly as if it
@@ -21,7 +21,7 @@ back to the newest readable step and moves the bad one aside to ``RUN/corrupt_ch
 With ``val_every`` on, ``RUN/val_best/<env_steps>/`` (written beside each checkpoint, at the
 same step) holds each seed's validation-best agent state (``agent``, the same layout as a
 checkpoint's) and ``meta`` (JSON): the selection rule and each seed's validation score and env
-step. ``load_agent(..., which="val_best")`` reads it.
+step (written and read by ``rsdrl.val_best``); ``rsdrl.agent_load.load_agent(..., which="val_best")`` loads it.
 """
 
 from __future__ import annotations
@@ -35,7 +35,6 @@ import jax
 import jax.numpy as jnp
 from flax import serialization
 
-from rsdrl import agents
 from rsdrl.config import RESUMABLE_KEYS, Config
 
 BUFFER_AUTO_BYTES = 2**30  # checkpoint_buffer=None: save buffer and env state up to this size
@@ -100,55 +99,6 @@ def manager(run_dir: Path, read_only: bool = False, which: str = "final"):
     read_only=read_only,
   )
   return ocp.CheckpointManager((Path(run_dir) / _FOLDERS[which]).absolute(), options=options)
-
-
-def save_val_best(run_dir: Path, step: int, agent_state, meta: dict) -> None:
-  """Writes the seeds' validation-best agent states (host arrays, leading seed axis) and their
-  ``meta`` at ``step`` (the checkpoint's env step) under RUN/val_best/."""
-  import orbax.checkpoint as ocp
-
-  if step in steps(run_dir, "val_best"):
-    # Only a save at the step a run resumed from (a stop before its first chunk): no
-    # validation has run since those agents were read from it.
-    return
-  mngr = manager(run_dir, which="val_best")
-  try:
-    args = ocp.args.Composite(
-      meta=ocp.args.JsonSave({**meta, "env_steps": step}),
-      agent=ocp.args.StandardSave(serialization.to_state_dict(agent_state)),
-    )
-    mngr.save(step, args=args, force=True)
-    mngr.wait_until_finished()
-  except Exception as e:  # noqa: BLE001 - orbax wraps a full disk in a ValueError
-    _raise_write_error(e, f"the validation-best agents {step}", Path(run_dir) / "val_best", step)
-  finally:
-    mngr.close()
-
-
-def read_val_best(run_dir: Path, agent_template=None) -> tuple[dict, object] | None:
-  """(meta, agent state) of the newest RUN/val_best/ step, or None where there is none. The
-  agent state (host arrays) has ``agent_template``'s structure; None without a template."""
-  import orbax.checkpoint as ocp
-
-  found = steps(run_dir, "val_best")
-  if not found:
-    return None
-  items = {"meta": ocp.args.JsonRestore()}
-  if agent_template is not None:
-    abstract = jax.tree.map(
-      lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype),
-      serialization.to_state_dict(agent_template),
-    )
-    items["agent"] = ocp.args.StandardRestore(abstract)
-  mngr = manager(run_dir, read_only=True, which="val_best")
-  try:
-    restored = mngr.restore(found[0], args=ocp.args.Composite(**items))
-  finally:
-    mngr.close()
-  if agent_template is None:
-    return dict(restored["meta"]), None
-  agent = serialization.from_state_dict(agent_template, jax.device_get(restored["agent"]))
-  return dict(restored["meta"]), agent
 
 
 def steps(run_dir: Path, which: str = "final") -> list[int]:
@@ -385,33 +335,6 @@ def restore(mngr, state, config: Config, sizes, env, run_dir: Path, log: Callabl
   return jax.device_put(state, shardings), meta
 
 
-def agent_step(run_dir: Path, which: str) -> int:
-  """The newest step of ``which``'s agents; RunError where there is none that belongs to the
-  newest checkpoint."""
-  if which == "final":
-    found = steps(run_dir)
-    if not found:
-      raise FileNotFoundError(
-        f"no checkpoint under {Path(run_dir) / 'checkpoints'}; train a run first (make train "
-        "RUN=...)"
-      )
-    return found[0]
-  if not steps(run_dir, which):
-    raise RunError(
-      f"{Path(run_dir) / 'val_best'} has no validation-best agents: the run trained with "
-      "val_every=0 or stopped before its first checkpoint"
-    )
-  # Written beside each checkpoint: one of another step belongs to another stretch of the
-  # run (resumed with val_every=0, or cut between the two saves), whose "final" agents differ.
-  saved, newest = steps(run_dir, which)[0], (steps(run_dir) or [None])[0]
-  if saved != newest:
-    raise RunError(
-      f"the validation-best agents under {Path(run_dir) / 'val_best'} are of env step "
-      f"{saved}, the newest checkpoint of {newest}: they do not belong to this checkpoint"
-    )
-  return saved
-
-
 def _move_aside(run_dir: Path, step: int) -> Path:
   """Moves checkpoint ``step`` to RUN/corrupt_checkpoints/ (``<step>-2`` etc. beside an earlier
   one of the same step); returns where it went."""
@@ -425,64 +348,16 @@ def _move_aside(run_dir: Path, step: int) -> Path:
   return target
 
 
-def load_agent(
-  run_dir: Path, env, seed_index: int = 0, which: str = "final", step: int | None = None
-):
-  """(agent module, agent state of seed ``seed_index``, run config) from a run's newest
-  readable checkpoint (``which="final"``) or its validation-best agents (``"val_best"``), or
-  those of env step ``step``: the config and the agent come from that one step, read once.
-  ``env``: an env with the run's observation (e.g. its held-out variant)."""
-  import orbax.checkpoint as ocp
-
-  if which not in WHICH:
-    raise ValueError(f"which={which!r} is not valid; expected one of {WHICH}")
-  if step is None:
-    step = agent_step(run_dir, which)
-  config = read_config(run_dir, step)
-  if not 0 <= seed_index < config.num_seeds:
-    raise ValueError(
-      f"seed_index {seed_index} out of range: the run trained {config.num_seeds} seed(s)"
-    )
-  obs_shape = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs
-  obs_example = jax.tree.map(lambda x: jnp.zeros((1,) + x.shape, x.dtype), obs_shape)
-  agent = agents.get(config.algo)
-  # The state's structure and shapes only (its values come from the checkpoint): no init to run.
-  template = jax.eval_shape(
-    lambda key: agent.init(key, obs_example, env.action_size, config), jax.random.PRNGKey(0)
-  )
-  # Onto this process's first device, whatever mesh the run was saved from.
-  device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-  stacked = jax.tree.map(
-    lambda x: jax.ShapeDtypeStruct((config.num_seeds,) + x.shape, x.dtype, sharding=device),
-    serialization.to_state_dict(template),
-  )
-  mngr = manager(run_dir, read_only=True, which=which)
-  try:
-    restored = mngr.restore(step, args=ocp.args.Composite(agent=ocp.args.StandardRestore(stacked)))
-  except Exception as e:  # noqa: BLE001
-    restored, message = None, _corrupt_message(run_dir, step, e, which)
-  finally:
-    mngr.close()
-  if restored is None:  # raised outside the except: orbax's error is not kept alive
-    raise CorruptCheckpoint(message)
-  one_seed = jax.tree.map(lambda x: jnp.asarray(x[seed_index]), restored["agent"])
-  return agent, serialization.from_state_dict(template, one_seed), config
-
-
 __all__ = [
   "BUFFER_AUTO_BYTES",
   "CorruptCheckpoint",
   "RunError",
-  "agent_step",
   "check_compatible",
-  "load_agent",
   "manager",
   "read_config",
   "read_meta",
-  "read_val_best",
   "restore",
   "save",
-  "save_val_best",
   "saves_data",
   "steps",
   "steps_aside",

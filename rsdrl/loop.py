@@ -25,6 +25,7 @@ import jax
 import numpy as np
 
 from rsdrl import checkpoint, presets, run_folder
+from rsdrl import val_best as val_best_lib
 from rsdrl.checkpoint import RunError
 from rsdrl.config import Config
 from rsdrl.logs import Throughput, check_finite, eval_record, open_logs, train_record
@@ -160,7 +161,7 @@ class _Run:
     )
     if self.val_best is not None:
       agents = self.val_best.agents(self.state.seeds.agent)
-      checkpoint.save_val_best(self.run_dir, step, agents, self.val_best.meta(self.config))
+      val_best_lib.save_val_best(self.run_dir, step, agents, self.val_best.meta(self.config))
     return step
 
   def restore(self, meta: dict | None, resume: bool, env) -> dict | None:

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import jax
 import numpy as np
+from flax import serialization
 
 from rsdrl import checkpoint
 from rsdrl.checkpoint import RunError
@@ -86,7 +87,7 @@ def resume_val_best(run_dir: Path, state, sizes, config, step: int, log) -> ValB
   if not checkpoint.steps(run_dir, "val_best"):
     return val_best
   try:
-    meta, agents = checkpoint.read_val_best(run_dir, jax.device_get(state.seeds.agent))
+    meta, agents = read_val_best(run_dir, jax.device_get(state.seeds.agent))
   except Exception as e:  # noqa: BLE001  (unreadable files: orbax raises many kinds)
     meta, agents, why = None, None, f"they cannot be read ({str(e).strip()[:200]})"
   else:
@@ -116,3 +117,54 @@ def resume_val_best(run_dir: Path, state, sizes, config, step: int, log) -> ValB
     f"{target}; the selection starts again"
   )
   return val_best
+
+
+def save_val_best(run_dir: Path, step: int, agent_state, meta: dict) -> None:
+  """Writes the seeds' validation-best agent states (host arrays, leading seed axis) and their
+  ``meta`` at ``step`` (the checkpoint's env step) under RUN/val_best/."""
+  import orbax.checkpoint as ocp
+
+  if step in checkpoint.steps(run_dir, "val_best"):
+    # Only a save at the step a run resumed from (a stop before its first chunk): no
+    # validation has run since those agents were read from it.
+    return
+  mngr = checkpoint.manager(run_dir, which="val_best")
+  try:
+    args = ocp.args.Composite(
+      meta=ocp.args.JsonSave({**meta, "env_steps": step}),
+      agent=ocp.args.StandardSave(serialization.to_state_dict(agent_state)),
+    )
+    mngr.save(step, args=args, force=True)
+    mngr.wait_until_finished()
+  except Exception as e:  # noqa: BLE001 - orbax wraps a full disk in a ValueError
+    checkpoint._raise_write_error(
+      e, f"the validation-best agents {step}", Path(run_dir) / "val_best", step
+    )
+  finally:
+    mngr.close()
+
+
+def read_val_best(run_dir: Path, agent_template=None) -> tuple[dict, object] | None:
+  """(meta, agent state) of the newest RUN/val_best/ step, or None where there is none. The
+  agent state (host arrays) has ``agent_template``'s structure; None without a template."""
+  import orbax.checkpoint as ocp
+
+  found = checkpoint.steps(run_dir, "val_best")
+  if not found:
+    return None
+  items = {"meta": ocp.args.JsonRestore()}
+  if agent_template is not None:
+    abstract = jax.tree.map(
+      lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype),
+      serialization.to_state_dict(agent_template),
+    )
+    items["agent"] = ocp.args.StandardRestore(abstract)
+  mngr = checkpoint.manager(run_dir, read_only=True, which="val_best")
+  try:
+    restored = mngr.restore(found[0], args=ocp.args.Composite(**items))
+  finally:
+    mngr.close()
+  if agent_template is None:
+    return dict(restored["meta"]), None
+  agent = serialization.from_state_dict(agent_template, jax.device_get(restored["agent"]))
+  return dict(restored["meta"]), agent

@@ -204,7 +204,7 @@ def test_val_best_keeps_each_seeds_lowest_rmse_with_every_goal_and_resumes(tmp_p
   kept agents round-trip through RUN/val_best/, and one of another step is moved aside."""
   from types import SimpleNamespace as ns
 
-  from rsdrl import checkpoint
+  from rsdrl import val_best as val_best_lib
 
   def val(rmse, goal, ended):
     return {"val/lateral_rmse": rmse, "val/goal_reached": goal, "val/episodes": ended}
@@ -228,7 +228,7 @@ def test_val_best_keeps_each_seeds_lowest_rmse_with_every_goal_and_resumes(tmp_p
   meta = vb.meta(config)
   assert meta["val_lateral_rmse"] == pytest.approx([0.25, 0.2, 0.1])
   assert meta["chosen_at_env_steps"] == [300, 200, 200]
-  checkpoint.save_val_best(tmp_path, 300, best, meta)
+  val_best_lib.save_val_best(tmp_path, 300, best, meta)
   state, sizes = ns(seeds=ns(agent=agent(0.0))), ns(num_seeds=3)
   back = resume_val_best(tmp_path, state, sizes, config, 300, print)
   assert back.env_steps == [300, 200, 200]
@@ -240,7 +240,7 @@ def test_val_best_keeps_each_seeds_lowest_rmse_with_every_goal_and_resumes(tmp_p
     (200, config, "saved at env step 300"),
     (300, other, "val_envs=4 (now 8)"),
   ):
-    checkpoint.save_val_best(tmp_path, 300, best, meta)  # again after the first move
+    val_best_lib.save_val_best(tmp_path, 300, best, meta)  # again after the first move
     logs = []
     again = resume_val_best(tmp_path, state, sizes, cfg, step, logs.append)
     assert np.isinf(again.score).all() and why in logs[0] and "moved them" in logs[0]

@@ -16,7 +16,7 @@ import pytest
 import envs
 import rsdrl.loop
 import rsdrl.preflight
-from rsdrl import checkpoint, run_folder
+from rsdrl import agent_load, checkpoint, run_folder
 from rsdrl.checkpoint import RunError
 from tests.cli_args import PROBE, SMALL
 from train import cli
@@ -238,7 +238,7 @@ def test_full_disk_torn_line_eval_while_training_and_every_checkpoint_corrupt(
   from eval import evaluate
   from eval.__main__ import main as eval_main
 
-  read, real_load = [], checkpoint.load_agent
+  read, real_load = [], agent_load.load_agent
 
   def load_agent(run_dir, env, seed_index, which, step):
     read.append(step)
@@ -247,7 +247,7 @@ def test_full_disk_torn_line_eval_while_training_and_every_checkpoint_corrupt(
   def probe_env(config):  # the probe has no routes: a rollout stand-in drives it
     return envs.make(config.env, {"obs": config.obs}, wrap=False)
 
-  monkeypatch.setattr(checkpoint, "load_agent", load_agent)
+  monkeypatch.setattr(agent_load, "load_agent", load_agent)
   monkeypatch.setattr(evaluate, "held_out_env", probe_env)
   monkeypatch.setattr(evaluate, "check_routes", lambda env: None)
   moves = []

@@ -18,7 +18,7 @@ import jax
 import numpy as np
 import pytest
 
-from rsdrl import checkpoint, distributed
+from rsdrl import agent_load, checkpoint, distributed
 from rsdrl.trainer import make_train
 from tests import probe_env
 from train import cli
@@ -62,7 +62,7 @@ def test_data_parallel_on_four_fake_devices(tmp_path):
   assert len(leaves) == len(saved.files)
   for i, leaf in enumerate(leaves):
     np.testing.assert_array_equal(np.asarray(leaf), saved[f"leaf{i}"])
-  agent, agent_state, _ = checkpoint.load_agent(keep, env_)
+  agent, agent_state, _ = agent_load.load_agent(keep, env_)
   np.testing.assert_array_equal(
     jax.tree.leaves(agent_state)[0], np.asarray(jax.tree.leaves(state.seeds.agent)[0][0])
   )

@@ -16,7 +16,8 @@ import pytest
 
 import rsdrl.loop
 import rsdrl.trainer
-from rsdrl import checkpoint, sac
+from rsdrl import agent_load, checkpoint, sac
+from rsdrl import val_best as val_best_lib
 from rsdrl.checkpoint import RunError
 from rsdrl.config import Config, parse_overrides
 import envs
@@ -161,14 +162,14 @@ def test_short_run_outputs_resume_and_refusals(tmp_path, capsys, caplog):
   assert perf["chunk_traces"] == 1
 
   # Resume (config from the checkpoint, new budget) continues at the saved step.
-  before, _ = checkpoint.read_val_best(run)
+  before, _ = val_best_lib.read_val_best(run)
   assert before["env_steps"] == 640 and before["val_envs"] == 4
   assert cli.main(["--run", str(run), "--resume", "--steps", "960"]) == 0
   out = capsys.readouterr().out
   assert "resumed" in out and "validation-best" not in out  # its val_best/ resumed with it
   assert [r["env_steps"] for r in read_jsonl(run)] == [160, 320, 480, 640, 800, 960]
   assert checkpoint.steps(run, "val_best") == [960]
-  after, _ = checkpoint.read_val_best(run)
+  after, _ = val_best_lib.read_val_best(run)
   for i, (was, now) in enumerate(zip(before["chosen_at_env_steps"], after["chosen_at_env_steps"])):
     # The choice made before the stop carries over: kept, or beaten by a later validation.
     assert was is None or now == was or now > 640, (i, was, now)
@@ -199,14 +200,14 @@ def test_short_run_outputs_resume_and_refusals(tmp_path, capsys, caplog):
   # and the Table I parts score), from the validation at its recorded step or the final one.
   probe_env = envs.make("tests.probe_env:Probe", {"obs": "sensor"}, wrap=False)
   caplog.clear()
-  _, best, _ = checkpoint.load_agent(run, probe_env, 0, which="val_best")
-  _, final, _ = checkpoint.load_agent(run, probe_env, 0)
+  _, best, _ = agent_load.load_agent(run, probe_env, 0, which="val_best")
+  _, final, _ = agent_load.load_agent(run, probe_env, 0)
   assert not [r.getMessage() for r in caplog.records if r.levelno >= 30]  # no orbax warnings
-  meta, _ = checkpoint.read_val_best(run)
+  meta, _ = val_best_lib.read_val_best(run)
   same = all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(best), jax.tree.leaves(final)))
   assert same == (meta["chosen_at_env_steps"][0] in (None, 960))
   with pytest.raises(ValueError, match=r"which='best' is not valid; expected one of \('final'"):
-    checkpoint.load_agent(run, probe_env, 0, which="best")
+    agent_load.load_agent(run, probe_env, 0, which="best")
 
   # Another algo on this checkpoint is refused, naming the difference.
   assert cli.main(["--run", str(run), "--resume", "--algo", "ddpg"]) == 1
@@ -224,7 +225,7 @@ def test_short_run_outputs_resume_and_refusals(tmp_path, capsys, caplog):
   capsys.readouterr()
   assert checkpoint.steps(run) == [1120, 960] and checkpoint.steps(run, "val_best") == [960]
   with pytest.raises(RunError, match="are of env step 960, the newest checkpoint of 1120"):
-    checkpoint.load_agent(run, probe_env, 0, which="val_best")
+    agent_load.load_agent(run, probe_env, 0, which="val_best")
   shutil.rmtree(run / "val_best")
   from eval.__main__ import main as eval_main
 

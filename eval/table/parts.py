@@ -19,7 +19,7 @@ from eval.table.protocol import Part, check_not_stale, load_parts, make_config, 
 from eval.table.report import report
 from eval.table.scoring import evaluate_run
 from rsdrl import agent_file
-from rsdrl.checkpoint import read_val_best
+from rsdrl.val_best import read_val_best
 from rsdrl.loop import run
 
 

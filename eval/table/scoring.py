@@ -10,7 +10,7 @@ import numpy as np
 
 from eval import evaluate
 from rsdrl import agent_file
-from rsdrl.checkpoint import load_agent
+from rsdrl.agent_load import load_agent
 
 READINGS = ("held_out", "train_map")  # the route sets a part is scored on (see ``reading_env``)
 

@@ -22,6 +22,7 @@ import numpy as np
 from eval import evaluate, provenance
 from eval.table.scoring import discounted_returns, rollout_seeds, seed_slice
 from rsdrl import checkpoint
+from rsdrl import val_best as val_best_lib
 
 DISCOUNTS = (0.99, 0.995, 0.998, 0.999, 1.0)
 
@@ -42,7 +43,7 @@ def agent_summary(per_route: dict, discounts) -> dict:
 def compare(run_dir: Path, routes: int, discounts=DISCOUNTS, log=print) -> dict:
   """Both agents of every seed of ``run_dir`` on ``routes`` validation routes."""
   config = checkpoint.read_config(run_dir)
-  found = checkpoint.read_val_best(run_dir)
+  found = val_best_lib.read_val_best(run_dir)
   if found is None:
     raise checkpoint.RunError(
       f"{run_dir / 'val_best'} has no validation-best agents: train with val_every > 0"
