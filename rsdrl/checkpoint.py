@@ -21,7 +21,8 @@ back to the newest readable step and moves the bad one aside to ``RUN/corrupt_ch
 With ``val_every`` on, ``RUN/val_best/<env_steps>/`` (written beside each checkpoint, at the
 same step) holds each seed's validation-best agent state (``agent``, the same layout as a
 checkpoint's) and ``meta`` (JSON): the selection rule and each seed's validation score and env
-step (written and read by ``rsdrl.val_best``); ``rsdrl.agent_load.load_agent(..., which="val_best")`` loads it.
+step (written and read by ``rsdrl.val_best``);
+``rsdrl.agent_load.load_agent(..., which="val_best")`` loads it.
 """
 
 from __future__ import annotations
