@@ -34,22 +34,7 @@ A step taken after a done step starts a new episode's bookkeeping at the route's
 (`info["ended"]`): brax's `AutoResetWrapper` restores only the first `pipeline_state` and obs,
 not `info`. Under `envs.AutoReset` (a fresh route per episode) this never fires.
 
-Tracking sensor, shape (16,), float32, units scaled so that each value is of order one. Three
-variants (`Config.sensor`, `SENSOR_VARIANTS`); every one is 16 floats, unused slots are 0:
-  "lookahead" (default; ours, not the paper's: it hands the agent the road ahead):
-    0 forward speed [10 m/s]          1 lateral (sideslip) speed [m/s]     2 yaw rate [rad/s]
-    3 lateral offset d [m], + left    4 heading error phi [rad], + left    5 steering angle [lock]
-    6 last throttle command [0, 1]    7 route distance left [100 m]
-    8..15 centreline points 5, 10, 15 and 20 m ahead along the road, (x, y) each in the car's
-          frame (x forward, y left) [10 m]
-  "route" (the paper's present state, read in the route frame; the Table I protocol's):
-    0..7 as "lookahead"; 8..15 zero. Nothing depends on the road beyond the car's own
-    projection onto it, so only the camera sees what comes next.
-  "world" (the stricter reading: what a tracker reports, no route-relative values):
-    0 forward speed [10 m/s]          1 lateral (sideslip) speed [m/s]     2 yaw rate [rad/s]
-    3, 4 position x, y in the world frame [100 m] (layouts are loops around the origin)
-    5, 6 cos, sin of the yaw         7, 8 velocity x, y in the world frame [10 m/s]
-    9 steering angle [lock]          10 last throttle command [0, 1]      11..15 zero
+Tracking sensor, shape (16,), float32, in three variants: `envs/sensor.py`.
 
 Image, shape (H, W, 4), uint8: RGB, then depth along the ray scaled as 255 * depth / max_depth
 (default max_depth 50 m; the sky reads 255). With `camera_depth=False`, (H, W, 3): RGB only,
@@ -71,17 +56,16 @@ from mujoco import mjx
 from envs import camera as camera_lib
 from envs import car
 from envs import track as track_lib
+from envs import sensor as sensor_lib
 from envs import weather as weather_lib
 from envs.control import (
   EPISODE_METRICS,
   _quat_yaw,
-  _wrap_angle,
   pure_pursuit,
   quat_to_mat,
   shaped_reward,
 )
 from envs.driving_config import (
-  _LOOKAHEAD,
   _RANDOM_SEED_OFFSET,
   SENSOR_SIZE,
   Config,
@@ -315,7 +299,7 @@ class CarTrack(Env):
     )
 
     track = info["track"]
-    kin = self._kinematics(d, info)
+    kin = sensor_lib.kinematics(d, info)
     proj = kin["proj"]
     delta = jnp.mod(proj.arc - info["arc"] + track.length / 2, track.length) - track.length / 2
     progress = info["progress"] + delta
@@ -391,21 +375,6 @@ class CarTrack(Env):
     info.update({k: jnp.where(ended, v, info[k]) for k, v in start.items()})
     return info
 
-  def _kinematics(self, d, info):
-    position = d.qpos[0:2]
-    rot = quat_to_mat(d.qpos[3:7])
-    yaw = jnp.arctan2(rot[1, 0], rot[0, 0])
-    proj = track_lib.project(info["track"], position, info["track_index"])
-    return {
-      "position": position,
-      "rotation": rot,
-      "yaw": yaw,
-      "upright": rot[2, 2],
-      "speed": jnp.linalg.norm(d.qvel[0:2]),
-      "heading_error": _wrap_angle(yaw - proj.heading),
-      "proj": proj,
-    }
-
   def position(self, state: State) -> jax.Array:
     """The car's (x, y) on the ground [m] (one env's state)."""
     return state.pipeline_state.qpos[0:2]
@@ -425,50 +394,10 @@ class CarTrack(Env):
     return jnp.any(gap < car.FOOTPRINT_RADIUS + self.config.obstacle_size)
 
   def sensor(self, state: State) -> jax.Array:
-    """The tracking-sensor vector of variant `config.sensor` (see the module docstring)."""
+    """The tracking-sensor vector of variant `config.sensor` (`envs/sensor.py`)."""
     d, info = state.pipeline_state, state.info
-    kin = self._kinematics(d, info)
-    rot, yaw, proj = kin["rotation"], kin["yaw"], kin["proj"]
-    v_body = rot.T @ d.qvel[0:3]
     steering = d.qpos[self._steer_qpos] / car.STEER_LOCK
-    throttle = info["last_action"][0]
-    variant = self.config.sensor
-    if variant == "world":
-      values = [
-        v_body[0] / 10.0,
-        v_body[1],
-        d.qvel[5],
-        kin["position"][0] / 100.0,
-        kin["position"][1] / 100.0,
-        jnp.cos(yaw),
-        jnp.sin(yaw),
-        d.qvel[0] / 10.0,
-        d.qvel[1] / 10.0,
-        steering,
-        throttle,
-      ]
-      present = jnp.stack(values)
-      return jnp.pad(present, (0, SENSOR_SIZE - len(values))).astype(jnp.float32)
-    present = jnp.stack(
-      [
-        v_body[0] / 10.0,
-        v_body[1],
-        d.qvel[5],
-        proj.lateral,
-        kin["heading_error"],
-        steering,
-        throttle,
-        (info["route_length"] - info["progress"]) / 100.0,
-      ]
-    )
-    if variant == "route":
-      return jnp.pad(present, (0, SENSOR_SIZE - present.shape[0])).astype(jnp.float32)
-    track = info["track"]
-    c, s = jnp.cos(yaw), jnp.sin(yaw)
-    to_car = jnp.array([[c, s], [-s, c]])
-    ahead = jnp.stack([track_lib.point_at(track, proj.arc + a)[0] for a in _LOOKAHEAD])
-    ahead = (ahead - kin["position"]) @ to_car.T
-    return jnp.concatenate([present, ahead.reshape(-1) / 10.0]).astype(jnp.float32)
+    return sensor_lib.tracking_sensor(self.config.sensor, d, info, steering)
 
   @property
   def mjx_model(self) -> mjx.Model:
@@ -513,7 +442,7 @@ class CarTrack(Env):
     towards the centreline 10 m ahead, hold `target_speed`. The reference driver of eval and
     frames; a sanity row, not a learner."""
     d, info = state.pipeline_state, state.info
-    kin = self._kinematics(d, info)
+    kin = sensor_lib.kinematics(d, info)
     c, s = jnp.cos(kin["yaw"]), jnp.sin(kin["yaw"])
     ahead = track_lib.point_at(info["track"], kin["proj"].arc + 10.0)[0] - kin["position"]
     ahead_car = jnp.stack([c * ahead[0] + s * ahead[1], -s * ahead[0] + c * ahead[1]])
