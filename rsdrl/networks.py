@@ -259,6 +259,67 @@ def stack_critic_params(params, num_critics: int, shared_encoder: bool = False):
   }
 
 
+def _fused_critic_fns(encoder, hidden, dtype, shared, num_critics, feature_size, action_size):
+  """(init, apply, features, heads, encode) of the critics as one ensemble over stacked params."""
+  enc_mod, head_mod = encoder(), MLP(hidden, 1, dtype=dtype)
+  n_enc = 1 if shared else num_critics
+
+  def critic_init(key, obs):
+    k_enc, k_head = jax.random.split(key)
+    if shared:
+      enc_p = enc_mod.init(k_enc, obs)["params"]
+    else:
+      enc_p = jax.vmap(enc_mod.init, in_axes=(0, None))(jax.random.split(k_enc, n_enc), obs)
+      enc_p = enc_p["params"]
+    x = jnp.zeros(jax.tree.leaves(obs)[0].shape[:1] + (feature_size + action_size,))
+    head_p = jax.vmap(head_mod.init, in_axes=(0, None))(jax.random.split(k_head, num_critics), x)
+    return {"params": {"encoder": enc_p, "heads": head_p["params"]}}
+
+  def critic_features(params, obs):
+    enc_p = params["params"]["encoder"]
+    if shared:
+      return enc_mod.apply({"params": enc_p}, obs)[None]
+    return jax.vmap(lambda p: enc_mod.apply({"params": p}, obs))(enc_p)
+
+  def critic_heads(params, feats, action):
+    feats = jnp.broadcast_to(feats, (num_critics,) + feats.shape[1:])
+    action = jnp.broadcast_to(action, (num_critics,) + action.shape)
+    x = jnp.concatenate([feats, action.astype(feats.dtype)], axis=-1)
+    q = jax.vmap(lambda p, x: head_mod.apply({"params": p}, x))(params["params"]["heads"], x)
+    return jnp.moveaxis(q[..., 0], 0, -1)
+
+  def critic_apply(params, obs, action):
+    return critic_heads(params, critic_features(params, obs), action)
+
+  def encode(critic_params, obs):
+    return critic_features(critic_params, obs)[0]
+
+  return critic_init, critic_apply, critic_features, critic_heads, encode
+
+
+def _separate_critic_fns(encoder, hidden, dtype, shared, num_critics, action_size):
+  """(init, apply, features, heads, encode) of ``num_critics`` flax critics (``Critic``)."""
+  critic = Critic(encoder, hidden, num_critics, shared, dtype=dtype)
+
+  def critic_init(key, obs):
+    action = jnp.zeros(jax.tree.leaves(obs)[0].shape[:1] + (action_size,), jnp.float32)
+    return critic.init(key, obs, action)
+
+  def critic_apply(params, obs, action):
+    return critic.apply(params, obs, action)
+
+  def critic_features(params, obs):
+    return critic.apply(params, obs, method=Critic.features)
+
+  def critic_heads(params, feats, action):
+    return critic.apply(params, feats, action, method=Critic.heads_q)
+
+  def encode(critic_params, obs):
+    return critic.apply(critic_params, obs, method=Critic.encode)
+
+  return critic_init, critic_apply, critic_features, critic_heads, encode
+
+
 def make_networks(
   obs_mode: str,
   action_size: int,
@@ -300,60 +361,11 @@ def make_networks(
     "sensor": config.sensor_features,
   }[obs_mode]
 
-  def zeros_action(obs):
-    return jnp.zeros(jax.tree.leaves(obs)[0].shape[:1] + (action_size,), jnp.float32)
-
   if fused_critics:
-    enc_mod, head_mod = encoder(), MLP(hidden, 1, dtype=dtype)
-    n_enc = 1 if shared else num_critics
-
-    def critic_init(key, obs):
-      k_enc, k_head = jax.random.split(key)
-      if shared:
-        enc_p = enc_mod.init(k_enc, obs)["params"]
-      else:
-        enc_p = jax.vmap(enc_mod.init, in_axes=(0, None))(jax.random.split(k_enc, n_enc), obs)
-        enc_p = enc_p["params"]
-      x = jnp.zeros(jax.tree.leaves(obs)[0].shape[:1] + (feature_size + action_size,))
-      head_p = jax.vmap(head_mod.init, in_axes=(0, None))(jax.random.split(k_head, num_critics), x)
-      return {"params": {"encoder": enc_p, "heads": head_p["params"]}}
-
-    def critic_features(params, obs):
-      enc_p = params["params"]["encoder"]
-      if shared:
-        return enc_mod.apply({"params": enc_p}, obs)[None]
-      return jax.vmap(lambda p: enc_mod.apply({"params": p}, obs))(enc_p)
-
-    def critic_heads(params, feats, action):
-      feats = jnp.broadcast_to(feats, (num_critics,) + feats.shape[1:])
-      action = jnp.broadcast_to(action, (num_critics,) + action.shape)
-      x = jnp.concatenate([feats, action.astype(feats.dtype)], axis=-1)
-      q = jax.vmap(lambda p, x: head_mod.apply({"params": p}, x))(params["params"]["heads"], x)
-      return jnp.moveaxis(q[..., 0], 0, -1)
-
-    def critic_apply(params, obs, action):
-      return critic_heads(params, critic_features(params, obs), action)
-
-    def encode(critic_params, obs):
-      return critic_features(critic_params, obs)[0]
-
+    fns = _fused_critic_fns(encoder, hidden, dtype, shared, num_critics, feature_size, action_size)
   else:
-    critic = Critic(encoder, hidden, num_critics, shared, dtype=dtype)
-
-    def critic_init(key, obs):
-      return critic.init(key, obs, zeros_action(obs))
-
-    def critic_apply(params, obs, action):
-      return critic.apply(params, obs, action)
-
-    def critic_features(params, obs):
-      return critic.apply(params, obs, method=Critic.features)
-
-    def critic_heads(params, feats, action):
-      return critic.apply(params, feats, action, method=Critic.heads_q)
-
-    def encode(critic_params, obs):
-      return critic.apply(critic_params, obs, method=Critic.encode)
+    fns = _separate_critic_fns(encoder, hidden, dtype, shared, num_critics, action_size)
+  critic_init, critic_apply, critic_features, critic_heads, encode = fns
 
   def actor_init(key, obs):
     x = obs if not shared else jnp.zeros(jax.tree.leaves(obs)[0].shape[:1] + (feature_size,))
