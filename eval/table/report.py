@@ -107,8 +107,11 @@ def aggregate(protocol: dict, done: dict[str, dict]) -> list[dict]:
 
 
 def _pm(stat: dict | None, scale: float = 1.0, digits: int = 3) -> str:
+  """mean ± sample std; the mean alone for one seed (no spread to show)."""
   if stat is None:
     return "-"
+  if len(stat.get("per_seed", ())) == 1:
+    return f"{scale * stat['mean']:.{digits}f}"
   return f"{scale * stat['mean']:.{digits}f} ± {scale * stat['std']:.{digits}f}"
 
 
