@@ -22,7 +22,7 @@ from eval import provenance
 from eval.bench.common import machine_info
 from eval.bench.learner import fake_buffer
 from rsdrl import agents, presets, replay
-from rsdrl.config import CONV_IMPLS
+from rsdrl.config import ALGOS, CONV_IMPLS
 
 CAPACITY, NUM_ENVS, ACTION_SIZE = 8192, 16, 2
 
@@ -72,7 +72,7 @@ def _timed(config, seeds: int | None, size: int, updates: int, repeats: int) -> 
 
 def main(argv=None) -> int:
   p = argparse.ArgumentParser(prog="python -m eval.bench.seeds", description=__doc__)
-  p.add_argument("--algos", nargs="+", default=["sac"], choices=sorted(agents._AGENTS))
+  p.add_argument("--algos", nargs="+", default=["sac"], choices=ALGOS)
   p.add_argument("--conv-impls", nargs="+", default=list(CONV_IMPLS), choices=CONV_IMPLS)
   p.add_argument("--seeds", type=int, default=3, help="seeds side by side (vmapped)")
   p.add_argument("--fused", action="store_true", help="also with fused_critics")
