@@ -43,6 +43,7 @@ the paper's front camera.
 
 from __future__ import annotations
 
+import copy
 import functools
 from typing import Any
 
@@ -137,7 +138,7 @@ class CarTrack(Env):
     else:
       count = config.num_train_layouts if config.layouts == "train" else config.num_eval_layouts
       self._bank = track_lib.bank(track_lib.layout_seeds(config.layouts, count), **track_kwargs)
-    self._camera = None
+    self._camera, self._road_map = None, None
     if config.obs != "sensor":
       spec = camera_lib.CameraSpec(
         config.image_height,
@@ -168,6 +169,29 @@ class CarTrack(Env):
         if self._bank is None
         else _cached_road_map(config.layouts, self.num_layouts, tuple(sorted(track_kwargs.items())))
       )
+
+  def route_data(self, layouts) -> tuple | None:
+    """Bank layouts ``layouts`` as data, entry i holding layout ``layouts[i]``: the tracks and
+    the camera's road maps. ``on_routes(data)`` drives them from a function argument, so one
+    compiled rollout serves route sets of several envs (held-out, validation, training map)."""
+    if self._bank is None:
+      return None  # random layouts: each reset draws its own track
+    layouts = np.asarray(layouts)
+    tracks = track_lib.take(self._bank, layouts)
+    if self._road_map is None:
+      return tracks, None
+    return tracks, (self._road_map.field[layouts], self._road_map.origin[layouts])
+
+  def on_routes(self, data: tuple | None) -> CarTrack:
+    """This env on the layouts of ``route_data`` (arrays or tracers): ``reset_to(rng, i)``
+    starts on its entry i."""
+    if data is None:
+      return self
+    env = copy.copy(self)
+    env._bank, road = data
+    if road is not None:
+      env._road_map = track_lib.RoadMap(*road, self._road_map.resolution)
+    return env
 
   # ---- brax Env interface -----------------------------------------------------------------
   @property

@@ -100,11 +100,13 @@ def _route_env(config, split: str):
 
 
 def _rows(parser, args) -> list[tuple]:
-  """(name, env, policy, run folder or None, checkpoint step) of everything to score."""
+  """(name, env, policy(obs, *params), params, run folder or None, checkpoint step) of
+  everything to score; rows that share an env and a policy share one compiled rollout."""
   rows = []
   if args.reference:
     env = envs.make("CarTrack", {"obs": "sensor"}, held_out=True, wrap=False)
-    rows.append(("reference lane keeper (pure pursuit)", env, evaluate.reference_policy, None, 0))
+    name = "reference lane keeper (pure pursuit)"
+    rows.append((name, env, evaluate.reference_policy, (), None, 0))
   for run in args.run:
     try:
       # One step, read once: a run still training saves newer ones while this one is scored.
@@ -113,28 +115,30 @@ def _rows(parser, args) -> list[tuple]:
       env = _route_env(config, args.split)
     except (checkpoint.RunError, FileNotFoundError, ValueError) as e:
       parser.error(f"--run {run}: {e}")
-    rows.append((f"{config.algo.upper()} {config.obs} ({Path(run).name})", env, policy, run, step))
+    name = f"{config.algo.upper()} {config.obs} ({Path(run).name})"
+    rows.append((name, env, policy, (), run, step))
   for path in args.agents:
     try:
       config = agent_file.config_of(path)
       env = _route_env(config, args.split)
+      policy = None  # one per file: its seeds share the compiled rollout
       for i in range(config.num_seeds):
         agent, state, _ = agent_file.load(path, env, i, args.agent)
-        policy = functools.partial(_act, agent, state)
+        policy = policy or functools.partial(_act, agent)
         name = f"{config.algo.upper()} {config.obs} ({Path(path).stem}, seed {config.seed + i})"
-        rows.append((name, env, policy, None, None))
+        rows.append((name, env, policy, (state,), None, None))
     except (FileNotFoundError, ValueError) as e:
       parser.error(f"--agents {path}: {e}")
   return rows
 
 
-def _act(agent, state, obs):
+def _act(agent, obs, state):
   return agent.act(state, obs, jax.random.PRNGKey(0), deterministic=True)
 
 
-def _score(env, policy, routes: int) -> tuple[dict, dict]:
+def _score(rollout, params: tuple) -> tuple[dict, dict]:
   start = time.perf_counter()
-  per_route = jax.device_get(evaluate.make_rollout(env, policy, routes)())
+  per_route = jax.device_get(rollout(*params))
   summary = evaluate.summarize(per_route)
   summary["seconds"] = time.perf_counter() - start
   return summary, per_route
@@ -145,8 +149,12 @@ def main(argv=None):
   args = parser.parse_args(argv)
   _check_args(parser, args)
   results = []
-  for name, env, policy, run, step in _rows(parser, args):
-    summary, per_route = _score(env, policy, args.routes)
+  rollouts = {}
+  for name, env, policy, params, run, step in _rows(parser, args):
+    key = (id(env), id(policy))
+    if key not in rollouts:
+      rollouts[key] = evaluate.make_rollout(env, policy, args.routes)
+    summary, per_route = _score(rollouts[key], params)
     results.append((name, summary))
     print(
       f"{name}: RMSE {summary['rmse_mean']:.3f} m (min {summary['rmse_min']:.3f}, max "

@@ -160,7 +160,6 @@ def make_rollout(
   check_routes(env)
   max_steps = max_steps or env.config.episode_length
   keys = route_keys(num_routes)
-  layouts = jnp.arange(num_routes) % env.config.num_eval_layouts
 
   lateral_of, position_of = jax.vmap(env.lateral_offset), jax.vmap(env.position)
 
@@ -170,11 +169,11 @@ def make_rollout(
   def record(nxt, live):
     return lateral_of(nxt), position_of(nxt), nxt.reward, live
 
-  @jax.jit
-  def rollout(*policy_args):
-    state = jax.vmap(env.reset_to)(keys, layouts)
+  def run(data, *policy_args):
+    on = env.on_routes(data)
+    state = jax.vmap(on.reset_to)(keys, jnp.arange(num_routes))
     result = rollout_lib.rollout(
-      jax.vmap(env.step),
+      jax.vmap(on.step),
       lambda obs: policy(obs, *policy_args),
       state,
       max_steps,
@@ -187,7 +186,21 @@ def make_rollout(
       out.update(_route_traces(result.trace, state, trace_points))
     return out
 
+  jitted = jax.jit(run)
+
+  def rollout(*policy_args):
+    return jitted(rollout.data, *policy_args)
+
+  # The routes enter as an argument (``run(data, *policy_args)``), not as constants: the same
+  # compiled program drives another env's routes of the same shapes (``route_data``).
+  rollout.run, rollout.data = run, route_data(env, num_routes)
   return rollout
+
+
+def route_data(env, num_routes: int = NUM_ROUTES):
+  """The layouts of ``env``'s first ``num_routes`` routes (route i on layout i %
+  num_eval_layouts) as ``make_rollout``'s route argument."""
+  return env.route_data(np.arange(num_routes) % env.config.num_eval_layouts)
 
 
 def lateral_statistics(lateral, alive) -> dict:

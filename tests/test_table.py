@@ -264,16 +264,20 @@ def test_small_table_end_to_end(tmp_path):
   ):
     table_parts.run_table(protocol.SMALL_PROTOCOL, out, runs, only=["ddpg-sensor"], log=logs.append)
   assert path.read_bytes() == before and not (out / "parts/ddpg-sensor.s0-1.json").exists()
-  # The speed-trade diagnostic on the same run: each seed's two agents on 3 validation routes;
-  # at discount 1 the discounted return is the rollout's own undiscounted one.
-  trade = speed_trade.compare(runs / "small/sac-sensor.s0-1", routes=3, log=logs.append)
+  # The speed-trade diagnostic on the same run: each seed's two agents on the validation routes
+  # (the scoring's shapes: its compiled rollout drives them); at discount 1 the discounted
+  # return is the rollout's own undiscounted one.
+  e = protocol.SMALL_PROTOCOL["eval"]
+  trade = speed_trade.compare(
+    runs / "small/sac-sensor.s0-1", e["routes"], log=logs.append, max_steps=e["max_steps"]
+  )
   assert trade["split"] == "val" and [s["seed"] for s in trade["seeds"]] == [0, 1]
   assert trade["run_discount"] in trade["discounts"] and 1.0 in trade["discounts"]
   for s in trade["seeds"]:
     for which in ("final", "val_best"):
       a = s[which]
       assert a["discounted_return"]["1.0"] == pytest.approx(a["return"], rel=1e-5, abs=1e-3)
-      assert 0 < a["steps_per_route"] <= 50 and np.isfinite(a["lateral_rmse"])
+      assert 0 < a["steps_per_route"] <= e["max_steps"] and np.isfinite(a["lateral_rmse"])
 
 
 def test_time_limit_sends_sigterm():

@@ -1,7 +1,8 @@
 """The cost of seeds side by side: ms per SAC / DDPG update at the Table I protocol's size (32x32
 RGB fusion, batch 256, bf16), one seed plain and 1 / 3 seeds under ``jax.vmap`` as the trainer
-runs them, per ``conv_impl`` ("lax": a vmapped conv is a grouped convolution; "patches": a
-batched GEMM).
+runs them, and one seed at the seeds' summed batch (the same work in one network), per
+``conv_impl`` ("lax": a vmapped conv is a grouped convolution; "patches": a batched GEMM). Each
+timing comes with XLA's flop and byte counts of its compiled update.
 
     python -m eval.bench.seeds --out docs/results/bench_gpu_seeds_32px.json
     python -m eval.bench.seeds --tiny --out /tmp/seeds.json    # the CPU schema check
@@ -20,15 +21,17 @@ import numpy as np
 
 from eval import provenance
 from eval.bench.common import machine_info
-from eval.bench.learner import fake_buffer
+from eval.bench.learner import cost, fake_buffer, floors
 from rsdrl import agents, presets, replay
 from rsdrl.config import ALGOS, CONV_IMPLS
 
 CAPACITY, NUM_ENVS, ACTION_SIZE = 8192, 16, 2
+_NAMES = {None: "one_seed", 1: "vmap_one_seed", "wide": "one_seed_wide_batch"}
 
 
-def _timed(config, seeds: int | None, size: int, updates: int, repeats: int) -> float:
-  """Median ms per update of ``seeds`` vmapped seeds (None: one seed, no vmap)."""
+def _timed(config, seeds: int | None, size: int, updates: int, repeats: int) -> dict:
+  """Median ms per update of ``seeds`` vmapped seeds (None: one seed, no vmap), with XLA's
+  flop and byte counts of the compiled update and the device's floors for them."""
   agent = agents.get(config.algo)
   spec = {
     "image": jax.ShapeDtypeStruct((size, size, 3), jnp.uint8),
@@ -55,7 +58,8 @@ def _timed(config, seeds: int | None, size: int, updates: int, repeats: int) -> 
   else:
     fn, state, buf = jax.vmap(step), jax.vmap(init)(keys), jax.vmap(buffer)(keys)
     step_keys = jax.vmap(lambda k: jax.random.split(k, seeds))(jax.random.split(keys[0], updates))
-  update = jax.jit(fn, donate_argnums=0)
+  update = jax.jit(fn, donate_argnums=0).lower(state, buf, step_keys[0]).compile()
+  counts = cost(update)
   state, loss = update(state, buf, step_keys[0])
   jax.block_until_ready(loss)
   times = []
@@ -67,7 +71,14 @@ def _timed(config, seeds: int | None, size: int, updates: int, repeats: int) -> 
     times.append((time.perf_counter() - start) / updates * 1e3)
   if not np.all(np.isfinite(np.asarray(loss))):
     raise FloatingPointError(f"non-finite critic loss under {config.conv_impl}, seeds={seeds}")
-  return float(np.median(times))
+  ms = float(np.median(times))
+  tflops = None if counts["flops"] is None else counts["flops"] / ms * 1e-9
+  return {
+    "ms": ms,
+    **counts,
+    "tflop_per_s": tflops,
+    **floors(counts["flops"], counts["bytes_accessed"]),
+  }
 
 
 def main(argv=None) -> int:
@@ -95,15 +106,20 @@ def main(argv=None) -> int:
     for fused in (False, True) if args.fused else (False,):
       for impl in args.conv_impls:
         config = base.replace(conv_impl=impl, fused_critics=fused)
-        ms = {s: _timed(config, s, size, updates, repeats) for s in (None, 1, args.seeds)}
+        got = {s: _timed(config, s, size, updates, repeats) for s in (None, 1, args.seeds)}
+        # One seed at the seeds' summed batch: the same sample count in one network's GEMMs.
+        wide = config.replace(batch_size=config.batch_size * args.seeds)
+        got["wide"] = _timed(wide, None, size, updates, repeats)
         row = {
           "algo": algo,
           "conv_impl": impl,
           "fused_critics": fused,
-          "ms_one_seed": ms[None],
-          "ms_vmap_one_seed": ms[1],
-          f"ms_vmap_{args.seeds}_seeds": ms[args.seeds],
-          "ratio": ms[args.seeds] / ms[None],
+          "ms_one_seed": got[None]["ms"],
+          "ms_vmap_one_seed": got[1]["ms"],
+          f"ms_vmap_{args.seeds}_seeds": got[args.seeds]["ms"],
+          f"ms_one_seed_batch_x{args.seeds}": got["wide"]["ms"],
+          "ratio": got[args.seeds]["ms"] / got[None]["ms"],
+          "counts": {_NAMES.get(s, f"vmap_{s}_seeds"): got[s] for s in got},
         }
         rows.append(row)
         print(json.dumps(row), flush=True)

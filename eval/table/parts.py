@@ -110,8 +110,8 @@ def _score(source: Path, config, protocol: dict) -> dict:
   The validation-best and training-map readings are extra readings, decided before the parts
   ran: the final checkpoint on the held-out routes stays the scored one."""
   which = ("final", "val_best") if config.val_every else ("final",)
-  held_out = evaluate_run(source, config, protocol, which)
-  train_map = evaluate_run(source, config, protocol, which, reading="train_map")
+  readings = evaluate_run(source, config, protocol, which)
+  held_out, train_map = readings["held_out"], readings["train_map"]
   out = {"eval": held_out["final"], "train_map": {w: _summaries(train_map[w]) for w in which}}
   if config.val_every:
     meta = read_val_best(source)[0] if Path(source).is_dir() else _val_best_meta(source)

@@ -45,16 +45,26 @@ def rollout_seeds(
 ) -> dict[str, dict]:
   """Every seed's agent of a run driving ``routes`` routes of ``env`` with the per-step traces,
   for each agent set in ``which`` ("final": the newest checkpoint, "val_best": the
-  validation-best agents): ``{which: host arrays with a leading seed axis}``. One trace and one
-  compile serve every set (the agents differ only in their parameters)."""
+  validation-best agents): ``{which: host arrays with a leading seed axis}``."""
+  return rollout_route_sets(run_dir, config, {"": env}, routes, max_steps, which)[""]
+
+
+def rollout_route_sets(
+  source: Path, config, route_envs: dict, routes: int, max_steps, which=("final",)
+) -> dict[str, dict[str, dict]]:
+  """``rollout_seeds`` on the routes of each env of ``route_envs`` ({name: env}, envs of one
+  config but their layouts): ``{name: {which: per-seed arrays}}``. One trace and one compile
+  serve every agent set and every route set of the same shapes (the agents differ only in
+  their parameters, the route sets only in their layouts, both passed as arguments)."""
   which = (which,) if isinstance(which, str) else tuple(which)
   if not which:
     raise ValueError('rollout_seeds needs at least one agent set ("final", "val_best")')
-  loaded = {w: [_load(run_dir, env, i, w) for i in range(config.num_seeds)] for w in which}
-  agent, first, _ = loaded[which[0]][0]
+  first = next(iter(route_envs.values()))
+  loaded = {w: [_load(source, first, i, w) for i in range(config.num_seeds)] for w in which}
+  agent, template, _ = loaded[which[0]][0]
   # Each load builds its own template, whose static fields need not compare equal: stack the
   # leaves into the first seed's structure, the same for every set (so one trace serves all).
-  treedef = jax.tree.structure(first)
+  treedef = jax.tree.structure(template)
   states = {
     w: jax.tree.unflatten(
       treedef, [jax.numpy.stack(x) for x in zip(*(jax.tree.leaves(s) for _, s, _ in seeds))]
@@ -63,8 +73,13 @@ def rollout_seeds(
   }
   key = jax.random.PRNGKey(0)
   policy = lambda obs, state: agent.act(state, obs, key, deterministic=True)  # noqa: E731
-  rollout = jax.jit(jax.vmap(evaluate.make_rollout(env, policy, routes, max_steps, trace=True)))
-  return {w: jax.device_get(rollout(s)) for w, s in states.items()}
+  rollout = evaluate.make_rollout(first, policy, routes, max_steps, trace=True)
+  run = jax.jit(jax.vmap(rollout.run, in_axes=(None, 0)))
+  out = {}
+  for name, env in route_envs.items():
+    data = rollout.data if env is first else evaluate.route_data(env, routes)
+    out[name] = {w: jax.device_get(run(data, s)) for w, s in states.items()}
+  return out
 
 
 def seed_slice(per_seed: dict, i: int) -> dict:
@@ -73,16 +88,18 @@ def seed_slice(per_seed: dict, i: int) -> dict:
 
 
 def evaluate_run(
-  source: Path, config, protocol: dict, which: tuple[str, ...] = ("final",), reading="held_out"
-) -> dict[str, list[dict]]:
+  source: Path, config, protocol: dict, which: tuple[str, ...] = ("final",), readings=READINGS
+) -> dict[str, dict[str, list[dict]]]:
   """Scores every seed of a run's final checkpoint and / or its validation-best agents (the
-  sets in ``which``; ``source``: the run folder or its kept-agents file) on the routes of
-  ``reading`` (one compile): ``{which: per-seed results}``."""
-  env = reading_env(config, reading)
-  per_set = rollout_seeds(
-    source, config, env, protocol["eval"]["routes"], protocol["eval"]["max_steps"], which
-  )
-  return {w: seed_results(per_seed, config) for w, per_seed in per_set.items()}
+  sets in ``which``; ``source``: the run folder or its kept-agents file) on the routes of each
+  reading (one compile): ``{reading: {which: per-seed results}}``."""
+  route_envs = {r: reading_env(config, r) for r in readings}
+  e = protocol["eval"]
+  per_reading = rollout_route_sets(source, config, route_envs, e["routes"], e["max_steps"], which)
+  return {
+    r: {w: seed_results(per_seed, config) for w, per_seed in per_set.items()}
+    for r, per_set in per_reading.items()
+  }
 
 
 def seed_results(per_seed: dict, config) -> list[dict]:

@@ -40,8 +40,11 @@ def agent_summary(per_route: dict, discounts) -> dict:
   }
 
 
-def compare(run_dir: Path, routes: int, discounts=DISCOUNTS, log=print) -> dict:
-  """Both agents of every seed of ``run_dir`` on ``routes`` validation routes."""
+def compare(
+  run_dir: Path, routes: int, discounts=DISCOUNTS, log=print, max_steps: int | None = None
+) -> dict:
+  """Both agents of every seed of ``run_dir`` on ``routes`` validation routes of at most
+  ``max_steps`` steps (None: the env's episode length)."""
   config = checkpoint.read_config(run_dir)
   found = val_best_lib.read_val_best(run_dir)
   if found is None:
@@ -52,7 +55,7 @@ def compare(run_dir: Path, routes: int, discounts=DISCOUNTS, log=print) -> dict:
   discounts = tuple(sorted({*discounts, config.discount}))
   env = evaluate.held_out_env(config, validation=True)
   start = time.perf_counter()
-  rollouts = rollout_seeds(run_dir, config, env, routes, None, ("final", "val_best"))
+  rollouts = rollout_seeds(run_dir, config, env, routes, max_steps, ("final", "val_best"))
   seeds = []
   for i in range(config.num_seeds):
     entry = {"seed_index": i, "seed": config.seed + i}
