@@ -123,12 +123,10 @@ if os.environ.get("RSDRL_COMPILE_LOG"):
 
 
 # ---- scheduling over the xdist workers (`make test`: -n 2 --dist loadfile) --------------------
-# Each file runs on one worker, so a module's fixtures (an env compiled once, a rollout) are
-# built once, not once per worker. Files go out longest first (their times in a cold-cache run
-# on the 2-core CPU, two workers, at 025c544: table 192 s, brax 189 s, train_cli 234 s less its
-# 104 s CarTrack fusion run, now the golden case, golden 78 s plus about 40 s for that case and
-# 15 s for the DDPG one, learning 100 s, agents 87 s, env_camera 87 s, ...), so that no long
-# file is left to run alone at the end while the other worker idles.
+# Each file runs on one worker, so a module's or session's fixtures (an env compiled once, a
+# rollout) are built once per file that needs them: tests that share a compiled program live in
+# one file. Files go out longest first (their times in a cold-cache run, `--durations`), so
+# that no long file is left to run alone at the end while the other worker idles.
 LONGEST_FIRST = (
   "test_table.py",
   "test_brax.py",

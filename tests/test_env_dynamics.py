@@ -1,10 +1,11 @@
-"""CarTrack: reward, termination and physics."""
+"""CarTrack: reward, termination and physics, under jit and vmap."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import envs
 from envs.control import shaped_reward
 from tests.env_helpers import _on_route, _with_pose, _yaw  # noqa: F401
 
@@ -136,7 +137,7 @@ def test_steering_left_turns_left(sensor_env):
 
 @pytest.mark.slow  # 1000 steps from Python: about 18 s even with the step compiled
 def test_no_nan_over_thousands_of_random_steps(training_sensor_env):
-  env, reset, step = training_sensor_env  # the step test_env_registry.py also runs
+  env, reset, step = training_sensor_env  # the step the test below runs again
   batch, steps = 32, 1000  # 32k random steps
   state = reset(jax.random.split(jax.random.PRNGKey(0), batch))
   actions = jax.random.uniform(jax.random.PRNGKey(1), (steps, batch, 2), minval=-1.0, maxval=1.0)
@@ -154,3 +155,17 @@ def test_no_nan_over_thousands_of_random_steps(training_sensor_env):
     episodes = episodes + state.done.sum()
   assert not bool(jnp.any(jnp.stack(bad)))
   assert float(episodes) > batch  # random driving ends episodes; auto-reset starts new ones
+
+
+# ---- a batch under jit and vmap (the training step the test above compiles) ---------------
+def test_batch_of_layouts_steps_in_one_call_and_traces_once(training_sensor_env):
+  env, reset, step = training_sensor_env
+  state = reset(jax.random.split(jax.random.PRNGKey(0), 32))
+  pts = np.asarray(state.info["track"].points)
+  assert len({pts[i].tobytes() for i in range(32)}) > 1  # different layouts in one batch
+  state = step(state, jnp.zeros((32, 2), jnp.float32))
+  traced = step._cache_size()  # the fixture's step is shared: count from here
+  for i in range(1, 3):
+    state = step(state, jnp.full((32, 2), 0.1 * i, jnp.float32))
+  assert step._cache_size() == traced  # new layouts, new actions: no new trace
+  assert state.obs.shape == (32, envs.SENSOR_SIZE)

@@ -1,28 +1,12 @@
-"""CarTrack under jit and vmap, the registry, errors, envs.make (brax wrappers: the PPO test)."""
+"""The env registry, config errors and envs.make (brax wrappers: the PPO test; CarTrack under jit
+and vmap: test_env_dynamics.py, which compiles the same batched step)."""
 
-import jax
-import jax.numpy as jnp
-import numpy as np
 import pytest
 
 import envs
 import dataclasses
 
 from tests.env_helpers import _on_route, _with_pose, _yaw  # noqa: F401
-
-
-# ---- jit, vmap, tracing ---------------------------------------------------------------------
-def test_batch_of_layouts_steps_in_one_call_and_traces_once(training_sensor_env):
-  env, reset, step = training_sensor_env
-  state = reset(jax.random.split(jax.random.PRNGKey(0), 32))
-  pts = np.asarray(state.info["track"].points)
-  assert len({pts[i].tobytes() for i in range(32)}) > 1  # different layouts in one batch
-  state = step(state, jnp.zeros((32, 2), jnp.float32))
-  traced = step._cache_size()  # the fixture's step is shared: count from here
-  for i in range(1, 3):
-    state = step(state, jnp.full((32, 2), 0.1 * i, jnp.float32))
-  assert step._cache_size() == traced  # new layouts, new actions: no new trace
-  assert state.obs.shape == (32, envs.SENSOR_SIZE)
 
 
 # ---- registry and errors --------------------------------------------------------------------

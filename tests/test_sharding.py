@@ -29,7 +29,8 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_data_parallel_on_four_fake_devices(tmp_path):
   env = {
     **os.environ,
-    "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
+    # Few steps of small programs: compile time dominates, so LLVM optimises less.
+    "XLA_FLAGS": "--xla_force_host_platform_device_count=4 --xla_backend_optimization_level=0",
     "JAX_PLATFORMS": "cpu",
   }
   keep = tmp_path / "saved_on_4"
