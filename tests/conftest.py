@@ -11,6 +11,12 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 # compiles each once per CI run. Keyed by the computation and the jax version, so never stale.
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", "/tmp/rsdrl-test-jax-cache")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+# The suite's programs run a few steps each, so their compile time dominates: XLA compiles them
+# without LLVM's optimisations (in every worker and subprocess; same results within the golden
+# runs' tolerance). A user's XLA_FLAGS that set the level win.
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+  flags = os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
+  os.environ["XLA_FLAGS"] = flags.strip()
 
 import jax  # noqa: E402  (after the cache settings, which jax reads on import)
 
@@ -129,16 +135,18 @@ if os.environ.get("RSDRL_COMPILE_LOG"):
 # that no long file is left to run alone at the end while the other worker idles.
 LONGEST_FIRST = (
   "test_table.py",
-  "test_brax.py",
-  "test_train_cli.py",
-  "test_golden.py",
   "test_learning.py",
-  "test_agents.py",
-  "test_env_camera.py",
+  "test_brax.py",
+  "test_golden.py",
+  "test_train_cli.py",
   "test_env_dynamics.py",
-  "test_sharding.py",
+  "test_api.py",
+  "test_env_camera.py",
   "test_bench.py",
-  "test_env_registry.py",
+  "test_sharding.py",
+  "test_agents.py",
+  "test_video.py",
+  "test_run_folder.py",
   "test_networks.py",
   "test_env_tracks.py",
 )

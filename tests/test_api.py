@@ -3,8 +3,7 @@
 The snippet runs unchanged in a subprocess, except that ``rsdrl.train`` is given tiny sizes on
 top of the keys the snippet passes, and the tracking sensor instead of the camera (the same code
 path without the convs' compile, which is most of a fusion run's time on a CPU). The subprocess
-compiles without LLVM's optimisations (``--xla_backend_optimization_level=0``: a third less
-compile time for these few steps), which the other tests' processes do not share.
+inherits the suite's XLA flags (tests/conftest.py).
 """
 
 import json
@@ -76,7 +75,6 @@ def test_readme_snippet_trains_and_scores():
   code = readme_snippet()
   assert len(code.strip().splitlines()) <= 10
   env = dict(os.environ)
-  env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
   env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
   proc = subprocess.run(
     [sys.executable, "-c", RUNNER, json.dumps(TINY)],

@@ -29,8 +29,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_data_parallel_on_four_fake_devices(tmp_path):
   env = {
     **os.environ,
-    # Few steps of small programs: compile time dominates, so LLVM optimises less.
-    "XLA_FLAGS": "--xla_force_host_platform_device_count=4 --xla_backend_optimization_level=0",
+    "XLA_FLAGS": os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4",
     "JAX_PLATFORMS": "cpu",
   }
   keep = tmp_path / "saved_on_4"
