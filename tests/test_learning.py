@@ -125,7 +125,7 @@ def test_learns_probe_with_fusion(tiny_config, probe, optimum):
   config = tiny_config(
     algo=algo,
     obs=obs,
-    total_steps=12_800,
+    total_steps=6_400,
     hidden_sizes=(64, 64),
     batch_size=128,
     block_channels=(4,),
