@@ -90,12 +90,13 @@ PARTS = {
     ["--sections", "brax_sac"],
     420,
   ),
-  # One seed against 3 vmapped seeds of the Table I update, per conv_impl (lax: grouped convs).
+  # One seed against 3 vmapped seeds of the Table I update, per conv_impl (lax: grouped convs);
+  # four compiled updates per row (twin critics; `--fused` doubles the rows).
   "seeds_32px": (
     "bench_gpu_seeds_32px.json",
     "eval.bench.seeds",
-    ["--algos", "sac", "ddpg", "--fused"],
-    300,
+    ["--algos", "sac", "ddpg"],
+    420,
   ),
 }
 
