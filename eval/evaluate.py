@@ -141,7 +141,10 @@ def make_rollout(
 ):
   """Jitted `rollout(*args) -> per-route stats` of `policy(obs, *args) -> action` (batched) on
   the routes. Passing the agent's parameters as `args` (rather than closing over them) lets one
-  compiled rollout score many checkpoints or seeds, e.g. under `jax.vmap`.
+  compiled rollout score many checkpoints or seeds, e.g. under `jax.vmap`. The routes enter as
+  an argument too: `rollout.run(data, *args)` is the function before jit and `rollout.data`
+  these routes (`route_data`), so one compiled `run` drives another env's routes of the same
+  shapes (`eval.table.scoring.rollout_route_sets`).
 
   A route's steps are those from its start up to and including the step that ends it (goal,
   crash or the time limit); later steps are masked out. Every value below is accumulated
@@ -191,8 +194,6 @@ def make_rollout(
   def rollout(*policy_args):
     return jitted(rollout.data, *policy_args)
 
-  # The routes enter as an argument (``run(data, *policy_args)``), not as constants: the same
-  # compiled program drives another env's routes of the same shapes (``route_data``).
   rollout.run, rollout.data = run, route_data(env, num_routes)
   return rollout
 
