@@ -22,7 +22,7 @@ from collections.abc import Mapping
 
 from brax import envs as brax_envs
 
-from envs.control import EPISODE_METRICS
+from envs.episode import EPISODE_METRICS
 from envs.driving import CarTrack
 from envs.driving_config import OBS_MODES, SENSOR_SIZE, Config
 from envs.wrappers import AutoReset, wrap_for_training

@@ -1,5 +1,5 @@
 """The paper's per-step reward, the pure-pursuit lane keeper (the reference policy) and the
-rotation helpers of the car env; `EPISODE_METRICS` names the per-step metrics it reports."""
+rotation helpers of the car env."""
 
 from __future__ import annotations
 
@@ -56,15 +56,3 @@ def lane_keeping_action(sensor: jax.Array, target_speed: float = 8.0) -> jax.Arr
   """`pure_pursuit` on the "lookahead" tracking sensor (one env's (16,) vector)."""
   i, j = SENSOR_INDEX["ahead_10m"], SENSOR_INDEX["forward_speed"]
   return pure_pursuit(sensor[i : i + 2] * 10.0, sensor[j] * 10.0, target_speed)
-
-
-EPISODE_METRICS = (
-  "episode_return",
-  "episode_length",
-  "goal_reached",
-  "collision",
-  "lane_departure",
-  "distance",
-  "lateral_rmse",
-  "route_completion",
-)

@@ -1,52 +1,15 @@
 """CarTrack: drive a route along a procedural track, from a raycast RGB-D camera and a tracking sensor.
 
 The env composes the car model (`envs.car`), the track geometry (`envs.track`), the camera
-(`envs.camera`) and the weather (`envs.weather`) into brax's `Env` interface.
-
-Actions, shape (2,), float32 in [-1, 1] (out-of-range values are clipped, NaN reads as 0):
-  action[0]: acceleration. The paper's range is [0, 1]; the env maps an agent's [-1, 1] to it
-             as throttle = (action[0] + 1) / 2. This is the only place the mapping happens.
-  action[1]: steering in [-1, 1], +1 = full left lock (30 degrees).
-
-Reward (the paper's Eq. for R_t, per step): r = |v cos(phi)| - |v sin(phi)| - |v| |d|, with v the
-car's planar speed [m/s], phi its heading relative to the road direction [rad] and d its
-lateral offset from the lane centre [m]. A step that ends the episode on a collision (with an
-obstacle, or a rollover) or on leaving the lane (|d| > lane_width / 2) gets `crash_reward`
-(-200) instead; reaching the goal gets `goal_reward` (+100) instead.
-
-Termination vs truncation: collision, lane departure and goal set `done` = 1 and
-`info["truncation"]` = 0. Reaching `episode_length` steps sets `done` = 1 and
-`info["truncation"]` = 1: an agent must bootstrap through (or mask) truncations, never
-terminations.
-
-Metrics (`EPISODE_METRICS`), brax's convention: `state.metrics` holds per-step increments whose
-sum over an episode's steps is the episode's statistic, so brax's evaluator (which sums them)
-and our trainer both read them by summing. episode_return += reward, episode_length += 1,
-distance += driven metres; goal_reached, collision and lane_departure are 0 except on the
-episode's last step; route_completion and lateral_rmse telescope (value now minus value one
-step ago, so the sum is the final route completion in [0, 1] and the RMSE of the lateral
-offset over the episode's steps). A step keeps every other key of `state.metrics` (brax's
-wrappers add their own). The running values stay in `info`: "episode_return", "distance",
-"lateral_sq_sum", "progress" and "step_count" (not "steps": that key belongs to brax's
-`EpisodeWrapper`).
-
-A step taken after a done step starts a new episode's bookkeeping at the route's first state
-(`info["ended"]`): brax's `AutoResetWrapper` restores only the first `pipeline_state` and obs,
-not `info`. Under `envs.AutoReset` (a fresh route per episode) this never fires.
-
-Tracking sensor, shape (16,), float32, in three variants: `envs/sensor.py`.
-
-Image, shape (H, W, 4), uint8: RGB, then depth along the ray scaled as 255 * depth / max_depth
-(default max_depth 50 m; the sky reads 255). With `camera_depth=False`, (H, W, 3): RGB only,
-the paper's front camera.
+(`envs.camera`), the weather (`envs.weather`), the paper's reward (`envs.control`) and the
+episode's bookkeeping (`envs.episode`) into brax's `Env` interface. Actions, observations,
+reward, termination and metrics: docs/training.md, "The environment".
 """
 
 from __future__ import annotations
 
 import copy
 import functools
-from typing import Any
-
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -55,12 +18,11 @@ from brax.envs.base import Env, State
 from mujoco import mjx
 
 from envs import camera as camera_lib
-from envs import car
-from envs import track as track_lib
+from envs import car, episode
 from envs import sensor as sensor_lib
+from envs import track as track_lib
 from envs import weather as weather_lib
 from envs.control import (
-  EPISODE_METRICS,
   _quat_yaw,
   pure_pursuit,
   quat_to_mat,
@@ -271,29 +233,11 @@ class CarTrack(Env):
 
     weather = weather_lib.sample(k_weather) if cfg.randomize_weather else weather_lib.default()
     proj = track_lib.project(track, pos, track_lib.nearest_index(track, pos))
+    info = episode.start_info(k_next, layout, track, proj, route_length, obstacles, weather)
     zero = jnp.float32(0.0)
-    info: dict[str, Any] = {
-      "rng": k_next,
-      "layout": jnp.asarray(layout, jnp.int32),
-      "track": track,
-      "track_index": proj.index,
-      "arc": proj.arc,
-      "progress": zero,
-      "route_length": route_length,
-      "obstacles": obstacles,
-      "weather": weather,
-      "start_index": proj.index,
-      "start_arc": proj.arc,
-      "step_count": jnp.int32(0),
-      "ended": zero,
-      "last_action": jnp.zeros(2),
-      "truncation": zero,
-      "episode_return": zero,
-      "distance": zero,
-      "lateral_sq_sum": zero,
-    }
-    metrics = {k: zero for k in EPISODE_METRICS}
-    return State(pipeline_state=d, obs=None, reward=zero, done=zero, metrics=metrics, info=info)
+    return State(
+      pipeline_state=d, obs=None, reward=zero, done=zero, metrics=episode.start_metrics(), info=info
+    )
 
   def _place_obstacles(self, key, track, start_arc, route_length):
     n = self.config.num_obstacles
@@ -310,7 +254,7 @@ class CarTrack(Env):
   def advance(self, state: State, action: jax.Array) -> State:
     """Physics, reward and termination for one control step; obs is left stale."""
     cfg = self.config
-    info = self._restart_if_ended(dict(state.info))
+    info = episode.restart_if_ended(dict(state.info))
     action = jnp.clip(jnp.nan_to_num(action.astype(jnp.float32), nan=0.0), -1.0, 1.0)
     throttle = (action[0] + 1.0) / 2.0
     steer = action[1] * car.STEER_LOCK
@@ -346,58 +290,23 @@ class CarTrack(Env):
     truncation = (steps >= cfg.episode_length) & ~terminated
     done = (terminated | truncation).astype(jnp.float32)
 
-    step_distance = speed * cfg.timestep * cfg.substeps
-    lateral_sq_sum = info["lateral_sq_sum"] + lateral**2
-    # Per-step increments (module docstring): the two ratios telescope from their value one
-    # step ago, which is 0 at an episode's start.
-    completion = lambda p: jnp.clip(p / info["route_length"], 0.0, 1.0)
-    prev_rmse = jnp.sqrt(info["lateral_sq_sum"] / jnp.maximum(info["step_count"], 1))
-    metrics = dict(state.metrics)  # brax's wrappers keep their own keys here
-    metrics.update(
-      episode_return=reward,
-      episode_length=jnp.float32(1.0),
-      goal_reached=goal.astype(jnp.float32),
-      collision=(collision & ~lane_departure).astype(jnp.float32),
-      lane_departure=lane_departure.astype(jnp.float32),
-      distance=step_distance,
-      lateral_rmse=jnp.sqrt(lateral_sq_sum / steps) - prev_rmse,
-      route_completion=completion(progress) - completion(info["progress"]),
-    )
-    info.update(
-      rng=jax.random.fold_in(info["rng"], 1),
-      track_index=proj.index,
-      arc=proj.arc,
+    metrics, info = episode.record_step(
+      state.metrics,
+      info,
+      reward=reward,
+      goal=goal,
+      collision=collision,
+      lane_departure=lane_departure,
+      truncation=truncation,
+      done=done,
+      proj=proj,
       progress=progress,
-      step_count=steps,
-      ended=done,
+      step_distance=speed * cfg.timestep * cfg.substeps,
       last_action=jnp.array([throttle, action[1]]),
-      truncation=truncation.astype(jnp.float32),
-      episode_return=info["episode_return"] + reward,
-      distance=info["distance"] + step_distance,
-      lateral_sq_sum=lateral_sq_sum,
     )
     # Keep a diverged physics state out of the next step (the episode ends here anyway).
     d = jax.tree.map(lambda x: jnp.where(finite, x, jnp.nan_to_num(x)), d)
     return state.replace(pipeline_state=d, reward=reward, done=done, metrics=metrics, info=info)
-
-  def _restart_if_ended(self, info: dict) -> dict:
-    """After a done step, the episode's running values restart from the route's first state.
-
-    brax's `AutoResetWrapper` puts back the first `pipeline_state` but keeps `info`; the route
-    (track, start, length, obstacles, weather) is the same, so only these values go back."""
-    ended = info["ended"] > 0
-    start = {
-      "track_index": info["start_index"],
-      "arc": info["start_arc"],
-      "progress": jnp.zeros_like(info["progress"]),
-      "step_count": jnp.zeros_like(info["step_count"]),
-      "last_action": jnp.zeros_like(info["last_action"]),
-      "episode_return": jnp.zeros_like(info["episode_return"]),
-      "distance": jnp.zeros_like(info["distance"]),
-      "lateral_sq_sum": jnp.zeros_like(info["lateral_sq_sum"]),
-    }
-    info.update({k: jnp.where(ended, v, info[k]) for k, v in start.items()})
-    return info
 
   def position(self, state: State) -> jax.Array:
     """The car's (x, y) on the ground [m] (one env's state)."""

@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from rsdrl import networks as nets_lib
+from rsdrl import augment
 from rsdrl.config import COMPUTE_DTYPES, CONV_IMPLS
 from rsdrl.replay import Batch
 
@@ -96,8 +96,8 @@ def prepare_batch(config, batch: Batch, keys, action_size: int) -> Batch:
     return batch
   k_obs, k_next = keys
   return batch._replace(
-    obs=nets_lib.augment_obs(k_obs, batch.obs, config.obs),
-    next_obs=nets_lib.augment_obs(k_next, batch.next_obs, config.obs),
+    obs=augment.augment_obs(k_obs, batch.obs, config.obs),
+    next_obs=augment.augment_obs(k_next, batch.next_obs, config.obs),
   )
 
 

@@ -13,16 +13,9 @@ stop request within one chunk. Actions are uniform random for the first ``learni
 transitions. The iteration counter is shared by the seeds (not vmapped), so the ``lax.cond``
 stays a real branch.
 
-Data parallel over a ``data`` mesh axis (``make_mesh``; the ``devices`` key): the envs, their
-tallies and the replay buffer's env axis are split over the devices, the agent state, keys and
-counters are replicated. It is one program for 1..N devices: ``jax.jit`` with ``NamedSharding``
-in / out shardings (``state_shardings``) and a ``with_sharding_constraint`` on each sampled
-batch; XLA's SPMD partitioner runs each env step and replay insert on the device that owns the
-envs, and turns the loss's mean over the global batch into local sums plus an all-reduce, i.e.
-gradients averaged across devices. Each device samples ``batch_size / devices`` transitions from
-its own slice of the buffer (``replay.sample(shards=...)``): no replay data moves between
-devices. ``make_train(..., sample_shards=S)`` keeps that sampling scheme on another device count
-(a 1-device run with ``S=4`` computes what a 4-device run does, up to float summation order).
+Data parallel over a ``data`` mesh (``rsdrl.sharding``): one ``jax.jit`` program for 1..N
+devices, the envs and the replay buffer's env axis split, the rest replicated, each device
+sampling its own slice of the buffer (docs/architecture.md, "Data parallel by sharding").
 
 Episode statistics follow brax's convention: an env's ``state.metrics`` are per-step
 quantities whose sum over an episode is the episode's value (return, length, goal flag, route

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rsdrl import agent_lib, conv, networks
+from rsdrl import agent_lib, augment, conv, networks
 from rsdrl.config import Config
 from rsdrl.cpu import jit_once
 
@@ -136,7 +136,7 @@ def test_shared_encoder_actor_reads_stop_gradient_features():
 
 def test_random_shift_is_a_crop_of_the_padded_image():
   images = jax.random.randint(jax.random.PRNGKey(0), (8, 6, 6, 4), 0, 256).astype(jnp.uint8)
-  out = networks.random_shift(jax.random.PRNGKey(1), images, pad=2)
+  out = augment.random_shift(jax.random.PRNGKey(1), images, pad=2)
   assert out.shape == images.shape and out.dtype == jnp.uint8
   padded = np.pad(np.asarray(images), ((0, 0), (2, 2), (2, 2), (0, 0)), mode="edge")
   shifted = 0
@@ -151,7 +151,7 @@ def test_random_shift_is_a_crop_of_the_padded_image():
     shifted += (2, 2) not in crops
   assert shifted > 0
   sensor = jnp.ones((8, 16))
-  aug = networks.augment_obs(jax.random.PRNGKey(2), {"image": images, "sensor": sensor}, "fusion")
+  aug = augment.augment_obs(jax.random.PRNGKey(2), {"image": images, "sensor": sensor}, "fusion")
   np.testing.assert_array_equal(aug["sensor"], sensor)
 
 
