@@ -267,6 +267,16 @@ def build_road_map(
   return RoadMap(field, lo.astype(jnp.float32), float(resolution))
 
 
+def pad_road_field(field: jax.Array, size: int) -> jax.Array:
+  """A road map's field (L, G, G, 2) grown to (L, size, size, 2) by repeating its last row and
+  column, so that maps of different banks stack. Its border cells lie a margin away from the
+  road (clipped off-road values), so the added cells read off-road, as points off the map do."""
+  grow = size - field.shape[1]
+  if grow < 0:
+    raise ValueError(f"a road field of {field.shape[1]} cells cannot shrink to {size}")
+  return jnp.pad(field, ((0, 0), (0, grow), (0, grow), (0, 0)), mode="edge")
+
+
 def sample_road_map(road_map: RoadMap, layout: jax.Array, points: jax.Array):
   """Bilinear lookup of (lateral [m], dash phase) at world points (P, 2) on one layout.
   Points off the map read as far off-road."""

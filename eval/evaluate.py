@@ -204,6 +204,19 @@ def route_data(env, num_routes: int = NUM_ROUTES):
   return env.route_data(np.arange(num_routes) % env.config.num_eval_layouts)
 
 
+def stack_route_data(datas: list):
+  """Route sets of ``route_data`` stacked on a new leading axis, for a rollout vmapped over
+  them; road maps of different sizes are grown to the largest (``track.pad_road_field``)."""
+  if any(d is None for d in datas):
+    raise ValueError("random layouts have no route data to stack")
+  tracks = jax.tree.map(lambda *x: jnp.stack(x), *[t for t, _ in datas])
+  if datas[0][1] is None:
+    return tracks, None
+  size = max(road[0].shape[1] for _, road in datas)
+  field = jnp.stack([track_lib.pad_road_field(road[0], size) for _, road in datas])
+  return tracks, (field, jnp.stack([road[1] for _, road in datas]))
+
+
 def lateral_statistics(lateral, alive) -> dict:
   """Per-route accumulators of the absolute lateral error from a per-step trace.
 

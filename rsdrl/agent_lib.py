@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import optax
 
 from rsdrl import augment
+from rsdrl import networks as nets_lib
 from rsdrl.config import COMPUTE_DTYPES, CONV_IMPLS
 from rsdrl.replay import Batch
 
@@ -69,6 +70,28 @@ def make_optimizer(
   if max_grad_norm > 0:
     tx = optax.chain(optax.clip_by_global_norm(max_grad_norm), tx)
   return optax.flatten(tx) if flat else tx
+
+
+def init_actor_critic(key, obs_example, action_size: int, config, *, actor_out_size, num_critics):
+  """(networks, actor params, critic params, actor optimiser, critic optimiser) of an agent,
+  with the learner options of ``config``; the same for SAC and DDPG."""
+  opts = learner_options(config)
+  networks = nets_lib.make_networks(
+    config.obs,
+    action_size,
+    config,
+    actor_out_size=actor_out_size,
+    num_critics=num_critics,
+    dtype=opts.compute_dtype,
+    fused_critics=opts.fused_critics,
+    conv_impl=opts.conv_impl,
+  )
+  k_actor, k_critic = jax.random.split(key)
+  critic_params = networks.critic_init(k_critic, obs_example)
+  actor_params = networks.actor_init(k_actor, obs_example)
+  actor_tx = make_optimizer(config.learning_rate, config.max_grad_norm, opts.flat_optimizer)
+  critic_tx = make_optimizer(config.critic_lr, config.max_grad_norm, opts.flat_optimizer)
+  return networks, actor_params, critic_params, actor_tx, critic_tx
 
 
 def copy_tree(tree):

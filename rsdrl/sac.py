@@ -34,7 +34,7 @@ from flax import struct
 
 from rsdrl import agent_lib
 from rsdrl import networks as nets_lib
-from rsdrl.agent_lib import make_optimizer, polyak
+from rsdrl.agent_lib import polyak
 from rsdrl.replay import Batch
 
 
@@ -59,22 +59,9 @@ class SACState:
 
 def init(key: jax.Array, obs_example, action_size: int, config) -> SACState:
   """``obs_example``: a batch of observations (leading axis), e.g. the vectorised reset obs."""
-  opts = agent_lib.learner_options(config)
-  networks = nets_lib.make_networks(
-    config.obs,
-    action_size,
-    config,
-    actor_out_size=2 * action_size,
-    num_critics=2,
-    dtype=opts.compute_dtype,
-    fused_critics=opts.fused_critics,
-    conv_impl=opts.conv_impl,
+  networks, actor_params, critic_params, actor_tx, critic_tx = agent_lib.init_actor_critic(
+    key, obs_example, action_size, config, actor_out_size=2 * action_size, num_critics=2
   )
-  k_actor, k_critic = jax.random.split(key)
-  critic_params = networks.critic_init(k_critic, obs_example)
-  actor_params = networks.actor_init(k_actor, obs_example)
-  actor_tx = make_optimizer(config.learning_rate, config.max_grad_norm, opts.flat_optimizer)
-  critic_tx = make_optimizer(config.critic_lr, config.max_grad_norm, opts.flat_optimizer)
   alpha_tx = optax.adam(config.alpha_lr)
   log_alpha = jnp.asarray(jnp.log(config.init_alpha), jnp.float32)
   return SACState(

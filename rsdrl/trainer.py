@@ -13,14 +13,11 @@ stop request within one chunk. Actions are uniform random for the first ``learni
 transitions. The iteration counter is shared by the seeds (not vmapped), so the ``lax.cond``
 stays a real branch.
 
-Data parallel over a ``data`` mesh (``rsdrl.sharding``): one ``jax.jit`` program for 1..N
-devices, the envs and the replay buffer's env axis split, the rest replicated, each device
-sampling its own slice of the buffer (docs/architecture.md, "Data parallel by sharding").
+Data parallel over the ``data`` mesh of ``rsdrl.sharding``, one program for 1..N devices
+(docs/architecture.md, "Data parallel by sharding").
 
-Episode statistics follow brax's convention: an env's ``state.metrics`` are per-step
-quantities whose sum over an episode is the episode's value (return, length, goal flag, route
-completion, ...). The trainer keeps a per-env running sum (``SeedState.tally``) and reports it
-for the envs whose episode ended.
+Episode statistics follow brax's convention (per-step metrics summed over an episode): a
+per-env running sum (``SeedState.tally``) is reported for the envs whose episode ended.
 """
 
 from __future__ import annotations
@@ -284,6 +281,25 @@ def _make_chunk(config: Config, sizes: Sizes, env_step, updates, traces: dict):
   return chunk
 
 
+def _make_init(agent, config: Config, sizes: Sizes, reset_batch):
+  """``init(key) -> TrainState``: every seed's envs reset, agent, empty buffer and tallies."""
+  n, a_size = config.num_envs, sizes.action_size
+
+  def init_seed(key):
+    k_env, k_agent, k_loop = jax.random.split(key, 3)
+    env_state = reset_batch(k_env)
+    agent_state = agent.init(k_agent, _first(env_state.obs), a_size, config)
+    buffer = replay.init(env_state.obs, a_size, config.replay_capacity, n)
+    tally = {k: jnp.zeros((n,), jnp.float32) for k in env_state.metrics}
+    return SeedState(agent_state, env_state, buffer, k_loop, jnp.zeros((), jnp.int32), tally)
+
+  def init(key) -> TrainState:
+    seeds = jax.vmap(init_seed)(jax.random.split(key, sizes.num_seeds))
+    return TrainState(seeds, jnp.zeros((), jnp.int32), jnp.asarray(sizes.random_iters, jnp.int32))
+
+  return init
+
+
 def make_train(
   config: Config,
   env,
@@ -324,20 +340,8 @@ def make_train(
   replicated = NamedSharding(mesh, P())
   by_batch = NamedSharding(mesh, P(DATA))
   episode_keys = frozenset(f"train/{k}" for k in reset_shape.metrics)
-  a_size = sizes.action_size
 
-  def init_seed(key):
-    k_env, k_agent, k_loop = jax.random.split(key, 3)
-    env_state = reset_batch(k_env)
-    agent_state = agent.init(k_agent, _first(env_state.obs), a_size, config)
-    buffer = replay.init(env_state.obs, a_size, config.replay_capacity, n)
-    tally = {k: jnp.zeros((n,), jnp.float32) for k in env_state.metrics}
-    return SeedState(agent_state, env_state, buffer, k_loop, jnp.zeros((), jnp.int32), tally)
-
-  def init(key) -> TrainState:
-    seeds = jax.vmap(init_seed)(jax.random.split(key, sizes.num_seeds))
-    return TrainState(seeds, jnp.zeros((), jnp.int32), jnp.asarray(sizes.random_iters, jnp.int32))
-
+  init = _make_init(agent, config, sizes, reset_batch)
   env_step = _make_env_step(agent, step_envs, sizes)
   updates = _make_updates(agent, sizes, by_batch)
   traces = {"chunk": 0}

@@ -79,3 +79,27 @@ def test_road_field_matches_brute_force():
   assert near.sum() > 50
   np.testing.assert_allclose(np.abs(np.asarray(lateral))[near], dist.min(1)[near], atol=1e-3)
   assert np.all(np.abs(np.asarray(lateral)) >= dist.min(1) - 1e-3)  # never closer than truth
+
+
+def test_padded_road_map_reads_as_the_original():
+  # Two banks of different extents stack only once the smaller map is grown; the camera must
+  # see the same road on it: the same lookups on the map, off-road beyond it.
+  bank = track_lib.bank([3, 5])
+  road = track_lib.build_road_map(bank, resolution=2.0)
+  size = road.field.shape[1]
+  padded = road._replace(field=track_lib.pad_road_field(road.field, size + 7))
+  lo = road.origin[1] - 30.0
+  span = (size + 30) * road.resolution
+  points = lo + span * jax.random.uniform(jax.random.PRNGKey(3), (4000, 2))
+  lat, dash = track_lib.sample_road_map(road, 1, points)
+  lat_p, dash_p = track_lib.sample_road_map(padded, 1, points)
+  uv = (points - road.origin[1]) / road.resolution
+  on_map = np.asarray(jnp.all((uv >= 0) & (uv <= size - 1.001), -1))
+  assert 500 < on_map.sum() < 3500
+  np.testing.assert_array_equal(np.asarray(lat_p)[on_map], np.asarray(lat)[on_map])
+  np.testing.assert_array_equal(np.asarray(dash_p)[on_map], np.asarray(dash)[on_map])
+  off_road = lambda x: np.abs(np.asarray(x)) >= 6.0  # noqa: E731  (the map's clip: grass)
+  np.testing.assert_array_equal(off_road(lat_p)[~on_map], True)
+  np.testing.assert_array_equal(off_road(lat)[~on_map], True)
+  with pytest.raises(ValueError, match="cannot shrink"):
+    track_lib.pad_road_field(road.field, size - 1)

@@ -11,6 +11,7 @@ import numpy as np
 from eval import evaluate
 from rsdrl import agent_file
 from rsdrl.agent_load import load_agent
+from rsdrl.cpu import cpu_step_chunk
 
 READINGS = ("held_out", "train_map")  # the route sets a part is scored on (see ``reading_env``)
 
@@ -55,7 +56,8 @@ def rollout_route_sets(
   """``rollout_seeds`` on the routes of each env of ``route_envs`` ({name: env}, envs of one
   config but their layouts): ``{name: {which: per-seed arrays}}``. One trace and one compile
   serve every agent set and every route set of the same shapes (the agents differ only in
-  their parameters, the route sets only in their layouts, both passed as arguments)."""
+  their parameters, the route sets only in their layouts, both passed as arguments), all of
+  them in one batch where it fits."""
   which = (which,) if isinstance(which, str) else tuple(which)
   if not which:
     raise ValueError('rollout_seeds needs at least one agent set ("final", "val_best")')
@@ -74,12 +76,28 @@ def rollout_route_sets(
   key = jax.random.PRNGKey(0)
   policy = lambda obs, state: agent.act(state, obs, key, deterministic=True)  # noqa: E731
   rollout = evaluate.make_rollout(first, policy, routes, max_steps, trace=True)
-  run = jax.jit(jax.vmap(rollout.run, in_axes=(None, 0)))
-  out = {}
-  for name, env in route_envs.items():
-    data = rollout.data if env is first else evaluate.route_data(env, routes)
-    out[name] = {w: jax.device_get(run(data, s)) for w, s in states.items()}
-  return out
+  per_seed = jax.vmap(rollout.run, in_axes=(None, 0))
+  data = {
+    name: rollout.data if env is first else evaluate.route_data(env, routes)
+    for name, env in route_envs.items()
+  }
+  batch = routes * config.num_seeds * len(states) * len(data)
+  if rollout.data is None or cpu_step_chunk(getattr(first, "nv", None), batch, 1) is not None:
+    # Random layouts (no route data to stack), or a batch past the CPU's LAPACK limit: one
+    # program run per route set and agent set.
+    run = jax.jit(per_seed)
+    return {n: {w: jax.device_get(run(d, s)) for w, s in states.items()} for n, d in data.items()}
+  # Every route set x agent set x seed in one batch: one run of the compiled rollout, whose
+  # sequential steps then serve them all at once.
+  stack = lambda trees: jax.tree.map(lambda *x: jax.numpy.stack(x), *trees)  # noqa: E731
+  run = jax.jit(jax.vmap(jax.vmap(per_seed, in_axes=(None, 0)), in_axes=(0, None)))
+  out = jax.device_get(
+    run(evaluate.stack_route_data(list(data.values())), stack(list(states.values())))
+  )
+  return {
+    n: {w: jax.tree.map(lambda x, i=i, j=j: x[i, j], out) for j, w in enumerate(states)}
+    for i, n in enumerate(data)
+  }
 
 
 def seed_slice(per_seed: dict, i: int) -> dict:
