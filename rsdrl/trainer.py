@@ -77,8 +77,7 @@ class Sizes(NamedTuple):
   env_chunk: int | None = None  # envs per chunk of the CPU env step (cpu_step_chunk); None: all
 
 
-# The key of the validation episodes: the same for every run, seed and validation.
-VAL_KEY = 2_000_003
+VAL_KEY = 2_000_003  # the key of the validation episodes: the same for every run and seed
 
 
 class Trainer(NamedTuple):
