@@ -27,29 +27,42 @@ def rollout(
   acc: Any = None,
   record: Callable | None = None,
 ) -> Rollout:
-  """Drives ``policy(obs) -> actions`` from the batch ``state`` for ``length`` steps of the
-  batched ``step(state, actions) -> state``. An env's counted steps run from the start up to and
-  including the step that ends its first episode; later steps are masked out.
+  """Drives ``policy(obs) -> actions`` from the batch ``state`` for at most ``length`` steps of
+  the batched ``step(state, actions) -> state``. An env's counted steps run from the start up to
+  and including the step that ends its first episode; later steps are masked out, and the
+  rollout stops once every env's first episode has ended (the masked steps left would change
+  nothing it returns but ``state``).
 
   ``accumulate(acc, next_state, live) -> acc`` and ``record(next_state, live) -> pytree`` see
-  every step, ``live`` (B,) float32 being 1 on counted steps and 0 after.
+  every step, ``live`` (B,) float32 being 1 on counted steps and 0 after. The trace holds
+  ``length`` records, zeros after the step where the rollout stopped (``live`` 0 there).
   """
 
-  def body(carry, _):
-    state, alive, sums, acc = carry
+  def advance(state, alive, sums, acc):
     nxt = step(state, policy(state.obs))
     live = alive.astype(jnp.float32)
     sums = {k: sums[k] + nxt.metrics[k] * live for k in sums}
     if accumulate is not None:
       acc = accumulate(acc, nxt, live)
-    out = None if record is None else record(nxt, live)
-    return (nxt, alive & (nxt.done == 0), sums, acc), out
+    return nxt, live, alive & (nxt.done == 0), sums, acc
+
+  def body(carry):
+    t, state, alive, sums, acc, trace = carry
+    nxt, live, alive, sums, acc = advance(state, alive, sums, acc)
+    if record is not None:
+      trace = jax.tree.map(lambda buf, x: buf.at[t].set(x), trace, record(nxt, live))
+    return t + 1, nxt, alive, sums, acc, trace
 
   batch = state.done.shape[0]
+  alive = jnp.ones(batch, bool)
   zeros = {k: jnp.zeros(batch) for k in state.metrics}
-  (state, alive, sums, acc), trace = jax.lax.scan(
-    body, (state, jnp.ones(batch, bool), zeros, acc), None, length=length
-  )
+  trace = None
+  if record is not None:
+    shapes = jax.eval_shape(lambda s: record(advance(s, alive, zeros, acc)[0], alive * 1.0), state)
+    trace = jax.tree.map(lambda x: jnp.zeros((length, *x.shape), x.dtype), shapes)
+  carry = (jnp.int32(0), state, alive, zeros, acc, trace)
+  keep_going = lambda c: (c[0] < length) & jnp.any(c[2])  # noqa: E731
+  _, state, alive, sums, acc, trace = jax.lax.while_loop(keep_going, body, carry)
   return Rollout(state, alive, sums, acc, trace)
 
 

@@ -51,7 +51,12 @@ PAPER_PROTOCOL = {
   },
   # The protocol's env keys (32x32 RGB, the route sensor, ...) and per-obs keys live there too.
   "env": dict(presets.PROTOCOLS["paper"]["env"]),
-  "obs_config": presets.PROTOCOLS["paper"]["obs_config"],
+  # Per obs, plus the convs of the image rows as one GEMM each (``conv_impl="patches"``): the
+  # same convolution as lax's, faster on a GPU at these sizes (docs/perf_notes.md).
+  "obs_config": {
+    obs: {**keys, "conv_impl": "patches"}
+    for obs, keys in presets.PROTOCOLS["paper"]["obs_config"].items()
+  },
   "eval": {"routes": 25, "max_steps": None},
 }
 
@@ -205,9 +210,11 @@ def load_parts(out: Path) -> dict[str, dict]:
   return done
 
 
-# Config keys that say how a part was run or logged, not what it trained.
+# Config keys that say how a part was run or logged, not what it trained (``conv_impl``: the
+# same convolution computed another way).
 RUNTIME_KEYS = frozenset(
   {"progress", "log_every", "checkpoint_every", "checkpoint_buffer", "eval_every", "devices"}
+  | {"conv_impl"}
   | {"eval_envs", "eval_steps", "val_every", "val_envs"}
 )
 
