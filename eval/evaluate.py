@@ -138,6 +138,7 @@ def make_rollout(
   max_steps: int | None = None,
   trace: bool = False,
   trace_points: int = 128,
+  until_done: bool = True,
 ):
   """Jitted `rollout(*args) -> per-route stats` of `policy(obs, *args) -> action` (batched) on
   the routes. Passing the agent's parameters as `args` (rather than closing over them) lets one
@@ -158,7 +159,8 @@ def make_rollout(
     sum/<metric>: the sum of `state.metrics[<metric>]` over the route's steps.
   With `trace=True` also per step: lateral (R, T) [m], position (R, T, 2) [m], reward (R, T),
   alive (R, T) (1 on the route's steps), and route_xy (R, trace_points, 2): the ideal route,
-  the lane centre from the start over the route's length.
+  the lane centre from the start over the route's length. The rollout ends when every route
+  has (`until_done=False`: after `max_steps` steps whatever happens).
   """
   check_routes(env)
   max_steps = max_steps or env.config.episode_length
@@ -183,6 +185,7 @@ def make_rollout(
       accumulate,
       _zero_accumulators(num_routes),
       record if trace else None,
+      until_done,
     )
     out = _route_stats(result, state)
     if trace:

@@ -26,12 +26,13 @@ def rollout(
   accumulate: Callable | None = None,
   acc: Any = None,
   record: Callable | None = None,
+  until_done: bool = True,
 ) -> Rollout:
   """Drives ``policy(obs) -> actions`` from the batch ``state`` for at most ``length`` steps of
   the batched ``step(state, actions) -> state``. An env's counted steps run from the start up to
   and including the step that ends its first episode; later steps are masked out, and the
   rollout stops once every env's first episode has ended (the masked steps left would change
-  nothing it returns but ``state``).
+  nothing it returns but ``state``), or with ``until_done=False`` runs all ``length`` steps.
 
   ``accumulate(acc, next_state, live) -> acc`` and ``record(next_state, live) -> pytree`` see
   every step, ``live`` (B,) float32 being 1 on counted steps and 0 after. The trace holds
@@ -61,7 +62,7 @@ def rollout(
     shapes = jax.eval_shape(lambda s: record(advance(s, alive, zeros, acc)[0], alive * 1.0), state)
     trace = jax.tree.map(lambda x: jnp.zeros((length, *x.shape), x.dtype), shapes)
   carry = (jnp.int32(0), state, alive, zeros, acc, trace)
-  keep_going = lambda c: (c[0] < length) & jnp.any(c[2])  # noqa: E731
+  keep_going = lambda c: (c[0] < length) & (jnp.any(c[2]) | (not until_done))  # noqa: E731
   _, state, alive, sums, acc, trace = jax.lax.while_loop(keep_going, body, carry)
   return Rollout(state, alive, sums, acc, trace)
 

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from rsdrl import cpu
+from rsdrl import rollout as rollout_lib
 from rsdrl import trainer as trainer_lib
 from rsdrl.logs import cache_size, eval_record, train_record
 from rsdrl.val_best import ValBest, resume_val_best
@@ -34,6 +35,33 @@ def rollout_return(policy, obs_mode="sensor", key=jax.random.PRNGKey(123)):
 
 def optimal_policy(obs, info):
   return jax.vmap(probe_env.optimal_action)(info["point"], info["target"])
+
+
+def test_rollout_stops_once_every_first_episode_ended():
+  env = probe_env.load("Probe", {"obs": "sensor", "episode_length": 30})
+  state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(5), 8))
+  # At a quarter of the optimal step the routes end at different steps, all before the limit.
+  policy = lambda obs: 0.25 * jax.vmap(probe_env.optimal_action)(obs[:, :2], obs[:, 2:4])  # noqa: E731
+  record = lambda nxt, live: (nxt.reward, live)  # noqa: E731
+
+  def run(until_done):
+    step = jax.vmap(env.step)
+    return rollout_lib.rollout(step, policy, state, 60, record=record, until_done=until_done)
+
+  early, full = jax.jit(run, static_argnums=0)(True), jax.jit(run, static_argnums=0)(False)
+  lengths = np.asarray(full.trace[1].sum(0))
+  assert len(set(lengths)) > 2 and lengths.max() < 30, lengths
+  # It stopped at the longest first episode's last step; the full one ran all 60.
+  assert float(early.state.info["steps"].max()) == lengths.max()
+  assert float(full.state.info["steps"].max()) == 60
+  np.testing.assert_array_equal(early.alive, full.alive)
+  for k in full.sums:
+    np.testing.assert_array_equal(early.sums[k], full.sums[k])
+  live = np.asarray(full.trace[1])
+  np.testing.assert_array_equal(np.asarray(early.trace[1]), live)
+  reward, reward_full = np.asarray(early.trace[0]), np.asarray(full.trace[0])
+  np.testing.assert_array_equal(reward * live, reward_full * live)
+  assert np.all(reward[int(lengths.max()) :] == 0)  # the records it never took
 
 
 def train_probe(config, env, epochs=None):

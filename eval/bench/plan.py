@@ -98,6 +98,14 @@ PARTS = {
     ["--algos", "sac", "ddpg"],
     420,
   ),
+  # Scoring a part (eval/bench/scoring.py): a SAC image part's kept agents on both readings, per
+  # set or in one batch, to the routes' end or for every step.
+  "scoring": (
+    "bench_gpu_scoring.json",
+    "eval.bench.scoring",
+    ["--agents", "docs/results/table1/agents/sac-image.s1.msgpack"],
+    240,
+  ),
 }
 
 

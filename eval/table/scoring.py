@@ -51,13 +51,21 @@ def rollout_seeds(
 
 
 def rollout_route_sets(
-  source: Path, config, route_envs: dict, routes: int, max_steps, which=("final",)
+  source: Path,
+  config,
+  route_envs: dict,
+  routes: int,
+  max_steps,
+  which=("final",),
+  one_batch: bool | None = None,
+  until_done: bool = True,
 ) -> dict[str, dict[str, dict]]:
   """``rollout_seeds`` on the routes of each env of ``route_envs`` ({name: env}, envs of one
   config but their layouts): ``{name: {which: per-seed arrays}}``. One trace and one compile
   serve every agent set and every route set of the same shapes (the agents differ only in
   their parameters, the route sets only in their layouts, both passed as arguments), all of
-  them in one batch where it fits."""
+  them in one batch on a GPU (``one_batch=None``; False: one program run per set).
+  ``until_done``: `eval.evaluate.make_rollout`'s."""
   which = (which,) if isinstance(which, str) else tuple(which)
   if not which:
     raise ValueError('rollout_seeds needs at least one agent set ("final", "val_best")')
@@ -75,16 +83,23 @@ def rollout_route_sets(
   }
   key = jax.random.PRNGKey(0)
   policy = lambda obs, state: agent.act(state, obs, key, deterministic=True)  # noqa: E731
-  rollout = evaluate.make_rollout(first, policy, routes, max_steps, trace=True)
+  rollout = evaluate.make_rollout(
+    first, policy, routes, max_steps, trace=True, until_done=until_done
+  )
   per_seed = jax.vmap(rollout.run, in_axes=(None, 0))
   data = {
     name: rollout.data if env is first else evaluate.route_data(env, routes)
     for name, env in route_envs.items()
   }
   batch = routes * config.num_seeds * len(states) * len(data)
-  if rollout.data is None or cpu_step_chunk(getattr(first, "nv", None), batch, 1) is not None:
-    # Random layouts (no route data to stack), or a batch past the CPU's LAPACK limit: one
-    # program run per route set and agent set.
+  on_cpu = jax.default_backend() == "cpu"
+  if one_batch is None:
+    # A GPU steps a small batch in about the time of a large one; a CPU does not
+    # (docs/perf_notes.md, "Scoring a part"). Random layouts have no route data to stack.
+    one_batch = not on_cpu and rollout.data is not None
+  if on_cpu and cpu_step_chunk(getattr(first, "nv", None), batch, 1) is not None:
+    one_batch = False  # past the CPU's LAPACK limit in one batch (rsdrl.cpu)
+  if not one_batch:
     run = jax.jit(per_seed)
     return {n: {w: jax.device_get(run(d, s)) for w, s in states.items()} for n, d in data.items()}
   # Every route set x agent set x seed in one batch: one run of the compiled rollout, whose

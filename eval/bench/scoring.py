@@ -1,0 +1,83 @@
+"""The cost of scoring a Table I part: seconds to load, compile and run the rollouts of every
+seed's final and validation-best agents (a kept-agents file) on the held-out and training-map
+routes, as a part scores them, per way of running them: one program run per route set and agent
+set, or all of them in one batch; each to the routes' end or for all ``max_steps`` steps.
+
+    python -m eval.bench.scoring --agents docs/results/table1/agents/ddpg-image.s1.msgpack \
+        --out docs/results/bench_cpu_scoring.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from eval import provenance
+from eval.bench.common import machine_info
+from eval.table.scoring import READINGS, reading_env, rollout_route_sets
+from rsdrl import agent_file
+
+CASES = {  # name: (one_batch, until_done)
+  "per_set_full": (False, False),
+  "per_set_until_done": (False, True),
+  "one_batch_full": (True, False),
+  "one_batch_until_done": (True, True),
+}
+
+
+def time_case(agents: Path, routes: int, max_steps, one_batch: bool, until_done: bool) -> dict:
+  """Wall seconds of one scoring (load, compile and run) and what it computed."""
+  config = agent_file.config_of(agents)
+  route_envs = {r: reading_env(config, r) for r in READINGS}
+  which = ("final", "val_best")
+  t0 = time.perf_counter()
+  out = rollout_route_sets(
+    agents, config, route_envs, routes, max_steps, which, one_batch, until_done
+  )
+  seconds = time.perf_counter() - t0
+  held_out = out["held_out"]["final"]
+  return {
+    "seconds": seconds,
+    "route_sets": len(route_envs),
+    "agent_sets": len(which),
+    "seeds": config.num_seeds,
+    "longest_route_steps": int(max(np.max(v["steps"]) for s in out.values() for v in s.values())),
+    "held_out_final_rmse_mean": float(np.mean(held_out["rmse"])),
+  }
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser(prog="python -m eval.bench.scoring", description=__doc__)
+  p.add_argument("--agents", type=Path, required=True, help="a kept-agents file (.msgpack)")
+  p.add_argument("--routes", type=int, default=25)
+  p.add_argument("--max-steps", type=int, default=None, help="default: the env's episode length")
+  p.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
+  p.add_argument("--out", type=Path, required=True)
+  args = p.parse_args(argv)
+  if problem := provenance.output_problem(args.out):
+    p.error(f"--out {args.out}: {problem}")
+  if not args.agents.is_file():
+    p.error(f"--agents {args.agents}: no such file (kept agents: docs/results/table1/agents/)")
+  payload = {
+    "machine": machine_info(),
+    "agents": str(args.agents),
+    "routes": args.routes,
+    "max_steps": args.max_steps,
+    "cases": {},
+  }
+  for name in args.cases:
+    row = time_case(args.agents, args.routes, args.max_steps, *CASES[name])
+    payload["cases"][name] = row
+    print(f"{name:22s} {row['seconds']:7.1f} s  longest route {row['longest_route_steps']} steps")
+    provenance.write_atomic(args.out, json.dumps(payload, indent=1) + "\n")
+  print(f"wrote {args.out}")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
