@@ -64,7 +64,7 @@ def rollout_route_sets(
   config but their layouts): ``{name: {which: per-seed arrays}}``. One trace and one compile
   serve every agent set and every route set of the same shapes (the agents differ only in
   their parameters, the route sets only in their layouts, both passed as arguments), all of
-  them in one batch on a GPU (``one_batch=None``; False: one program run per set).
+  them in one batch (``one_batch=None`` where it can; False: one program run per set).
   ``until_done``: `eval.evaluate.make_rollout`'s."""
   which = (which,) if isinstance(which, str) else tuple(which)
   if not which:
@@ -92,12 +92,9 @@ def rollout_route_sets(
     for name, env in route_envs.items()
   }
   batch = routes * config.num_seeds * len(states) * len(data)
-  on_cpu = jax.default_backend() == "cpu"
   if one_batch is None:
-    # A GPU steps a small batch in about the time of a large one; a CPU does not
-    # (docs/perf_notes.md, "Scoring a part"). Random layouts have no route data to stack.
-    one_batch = not on_cpu and rollout.data is not None
-  if on_cpu and cpu_step_chunk(getattr(first, "nv", None), batch, 1) is not None:
+    one_batch = rollout.data is not None  # random layouts have no route data to stack
+  if jax.default_backend() == "cpu" and cpu_step_chunk(getattr(first, "nv", None), batch, 1):
     one_batch = False  # past the CPU's LAPACK limit in one batch (rsdrl.cpu)
   if not one_batch:
     run = jax.jit(per_seed)
