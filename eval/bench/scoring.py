@@ -1,7 +1,8 @@
 """The cost of scoring a Table I part: seconds to load, compile and run the rollouts of every
 seed's final and validation-best agents (a kept-agents file) on the held-out and training-map
 routes, as a part scores them, per way of running them: one program run per route set and agent
-set, or all of them in one batch; each to the routes' end or for all ``max_steps`` steps.
+set, or per route set with the agent sets side by side; each to the routes' end or for all
+``max_steps`` steps.
 
     python -m eval.bench.scoring --agents docs/results/table1/agents/ddpg-image.s1.msgpack \
         --out docs/results/bench_cpu_scoring.json
@@ -23,10 +24,10 @@ from eval.table.scoring import READINGS, reading_env, rollout_route_sets
 from rsdrl import agent_file
 
 CASES = {  # name: (one_batch, until_done)
-  "per_set_full": (False, False),
-  "per_set_until_done": (False, True),
-  "one_batch_full": (True, False),
-  "one_batch_until_done": (True, True),
+  "per_agent_set_full": (False, False),
+  "per_agent_set_until_done": (False, True),
+  "agent_sets_batched_full": (True, False),
+  "agent_sets_batched_until_done": (True, True),
 }
 
 
@@ -73,7 +74,7 @@ def main(argv=None) -> int:
   for name in args.cases:
     row = time_case(args.agents, args.routes, args.max_steps, *CASES[name])
     payload["cases"][name] = row
-    print(f"{name:22s} {row['seconds']:7.1f} s  longest route {row['longest_route_steps']} steps")
+    print(f"{name:30s} {row['seconds']:7.1f} s  longest route {row['longest_route_steps']} steps")
     provenance.write_atomic(args.out, json.dumps(payload, indent=1) + "\n")
   print(f"wrote {args.out}")
   return 0

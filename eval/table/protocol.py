@@ -90,8 +90,6 @@ SMALL_PROTOCOL = {
     "val_envs": 2,
   },
   "env": {**PAPER_PROTOCOL["env"], "image_height": 16, "image_width": 16, "episode_length": 50},
-  # lax's convs: at these tiny sizes a CPU compiles them faster than the patches GEMMs.
-  "obs_config": presets.PROTOCOLS["paper"]["obs_config"],
   "eval": {"routes": 4, "max_steps": 40},
 }
 

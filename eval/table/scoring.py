@@ -57,15 +57,15 @@ def rollout_route_sets(
   routes: int,
   max_steps,
   which=("final",),
-  one_batch: bool | None = None,
+  one_batch: bool = True,
   until_done: bool = True,
 ) -> dict[str, dict[str, dict]]:
   """``rollout_seeds`` on the routes of each env of ``route_envs`` ({name: env}, envs of one
   config but their layouts): ``{name: {which: per-seed arrays}}``. One trace and one compile
-  serve every agent set and every route set of the same shapes (the agents differ only in
-  their parameters, the route sets only in their layouts, both passed as arguments), all of
-  them in one batch (``one_batch=None`` where it can; False: one program run per set).
-  ``until_done``: `eval.evaluate.make_rollout`'s."""
+  serve every agent set and every route set (the agents differ only in their parameters, the
+  route sets only in their layouts, both passed as arguments; road maps grown to one size): one
+  run per route set, the agent sets side by side (``one_batch``; False: one run per agent set
+  too). ``until_done``: `eval.evaluate.make_rollout`'s."""
   which = (which,) if isinstance(which, str) else tuple(which)
   if not which:
     raise ValueError('rollout_seeds needs at least one agent set ("final", "val_best")')
@@ -91,25 +91,22 @@ def rollout_route_sets(
     name: rollout.data if env is first else evaluate.route_data(env, routes)
     for name, env in route_envs.items()
   }
-  batch = routes * config.num_seeds * len(states) * len(data)
-  if one_batch is None:
-    one_batch = rollout.data is not None  # random layouts have no route data to stack
+  data = evaluate.common_road_maps(data)
+  batch = routes * config.num_seeds * len(states)
   if jax.default_backend() == "cpu" and cpu_step_chunk(getattr(first, "nv", None), batch, 1):
     one_batch = False  # past the CPU's LAPACK limit in one batch (rsdrl.cpu)
   if not one_batch:
     run = jax.jit(per_seed)
     return {n: {w: jax.device_get(run(d, s)) for w, s in states.items()} for n, d in data.items()}
-  # Every route set x agent set x seed in one batch: one run of the compiled rollout, whose
-  # sequential steps then serve them all at once.
+  # The agent sets side by side: one run of the compiled rollout per route set.
   stack = lambda trees: jax.tree.map(lambda *x: jax.numpy.stack(x), *trees)  # noqa: E731
-  run = jax.jit(jax.vmap(jax.vmap(per_seed, in_axes=(None, 0)), in_axes=(0, None)))
-  out = jax.device_get(
-    run(evaluate.stack_route_data(list(data.values())), stack(list(states.values())))
-  )
-  return {
-    n: {w: jax.tree.map(lambda x, i=i, j=j: x[i, j], out) for j, w in enumerate(states)}
-    for i, n in enumerate(data)
-  }
+  run = jax.jit(jax.vmap(per_seed, in_axes=(None, 0)))
+  both = stack(list(states.values()))
+  out = {}
+  for name, d in data.items():
+    res = jax.device_get(run(d, both))
+    out[name] = {w: jax.tree.map(lambda x, j=j: x[j], res) for j, w in enumerate(states)}
+  return out
 
 
 def seed_slice(per_seed: dict, i: int) -> dict:
