@@ -57,15 +57,15 @@ def rollout_route_sets(
   routes: int,
   max_steps,
   which=("final",),
-  one_batch: bool = True,
+  one_batch: bool | None = None,
   until_done: bool = True,
 ) -> dict[str, dict[str, dict]]:
   """``rollout_seeds`` on the routes of each env of ``route_envs`` ({name: env}, envs of one
   config but their layouts): ``{name: {which: per-seed arrays}}``. One trace and one compile
   serve every agent set and every route set (the agents differ only in their parameters, the
   route sets only in their layouts, both passed as arguments; road maps grown to one size): one
-  run per route set, the agent sets side by side (``one_batch``; False: one run per agent set
-  too). ``until_done``: `eval.evaluate.make_rollout`'s."""
+  run per route set, the agent sets side by side (``one_batch``, by default off a CPU; False:
+  one run per agent set too). ``until_done``: `eval.evaluate.make_rollout`'s."""
   which = (which,) if isinstance(which, str) else tuple(which)
   if not which:
     raise ValueError('rollout_seeds needs at least one agent set ("final", "val_best")')
@@ -92,6 +92,8 @@ def rollout_route_sets(
     for name, env in route_envs.items()
   }
   data = evaluate.common_road_maps(data)
+  if one_batch is None:  # a GPU steps a larger batch in about the time; a CPU does not
+    one_batch = jax.default_backend() != "cpu"  # (docs/perf_notes.md, "Scoring a part")
   batch = routes * config.num_seeds * len(states)
   if jax.default_backend() == "cpu" and cpu_step_chunk(getattr(first, "nv", None), batch, 1):
     one_batch = False  # past the CPU's LAPACK limit in one batch (rsdrl.cpu)
