@@ -10,6 +10,7 @@ import pytest
 
 import envs
 from eval import evaluate
+from eval.bench import scoring as bench_scoring
 from eval.table import parts as table_parts
 from eval.table import plots, protocol, report, scoring, speed_trade
 from eval.table.__main__ import main as table_main
@@ -233,6 +234,20 @@ def test_small_table_end_to_end(tmp_path):
   kept = json.loads((tmp_path / "kept.json").read_text())["rows"]
   assert [r["routes"] for r in kept] == [4, 4] and kept[0]["rmse_mean"] != kept[1]["rmse_mean"]
   assert all(np.isfinite(r["rmse_mean"]) for r in kept)
+  # The scoring bench times the same scoring (the part's compiled program: no compile of its
+  # own) and records what it scored.
+  e = protocol.SMALL_PROTOCOL["eval"]
+  argv = ["--agents", str(agents), "--routes", str(e["routes"]), "--max-steps", str(e["max_steps"])]
+  bench_out = tmp_path / "bench_scoring.json"
+  assert (
+    bench_scoring.main(argv + ["--cases", "per_agent_set_until_done", "--out", str(bench_out)]) == 0
+  )
+  timed = json.loads(bench_out.read_text())
+  timing = timed["cases"]["per_agent_set_until_done"]
+  assert timed["machine"]["backend"] == "cpu" and timing["seconds"] > 0
+  assert (timing["route_sets"], timing["agent_sets"], timing["seeds"]) == (2, 2, 2)
+  held_out = np.mean([s["summary"]["rmse_mean"] for s in part["eval"]])  # over seeds and routes
+  assert timing["held_out_final_rmse_mean"] == pytest.approx(held_out, rel=1e-5)
   verdicts = json.loads((out / "table1.json").read_text())["orderings"]
   assert {o["verdict"] for o in verdicts} == {"not resolved"}  # one row with seeds
   assert "| SAC Sensor-based | 2 |" in md.split("Validation-best agents")[1]
@@ -267,7 +282,6 @@ def test_small_table_end_to_end(tmp_path):
   # The speed-trade diagnostic on the same run: each seed's two agents on the validation routes
   # (the scoring's shapes: its compiled rollout drives them); at discount 1 the discounted
   # return is the rollout's own undiscounted one.
-  e = protocol.SMALL_PROTOCOL["eval"]
   trade = speed_trade.compare(
     runs / "small/sac-sensor.s0-1", e["routes"], log=logs.append, max_steps=e["max_steps"]
   )
