@@ -98,8 +98,8 @@ PARTS = {
     ["--algos", "sac", "ddpg"],
     420,
   ),
-  # Scoring a part (eval/bench/scoring.py): a SAC image part's kept agents on both readings, one agent
-  # set at a time or side by side, to the routes' end or for every step.
+  # Scoring a part (eval/bench/scoring.py): a SAC image part's kept agents on both readings,
+  # one agent set at a time or side by side, to the routes' end or for every step.
   "scoring": (
     "bench_gpu_scoring.json",
     "eval.bench.scoring",
