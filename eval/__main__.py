@@ -10,7 +10,6 @@ Routes, metrics and the table are described in eval/evaluate.py.
 from __future__ import annotations
 
 import argparse
-import functools
 import os
 import time
 from pathlib import Path
@@ -19,6 +18,7 @@ import jax
 
 import envs
 from eval import evaluate
+from eval.agents import rollout_route_sets, seed_slice
 from eval.provenance import output_problem, write_atomic
 from rsdrl import agent_file, agent_load, checkpoint
 from rsdrl.run_folder import write_error_message
@@ -42,6 +42,12 @@ def _parser() -> argparse.ArgumentParser:
   )
   parser.add_argument(
     "--routes", type=int, default=evaluate.NUM_ROUTES, help="number of held-out routes"
+  )
+  parser.add_argument(
+    "--max-steps",
+    type=int,
+    default=None,
+    help="control steps per route at most (default: the env's episode length)",
   )
   parser.add_argument(
     "--split",
@@ -74,6 +80,8 @@ def _check_args(parser, args) -> None:
     parser.error("nothing to evaluate: give --run RUN, --agents FILE and/or --reference")
   if args.routes <= 0:
     parser.error(f"--routes must be positive, got {args.routes}")
+  if args.max_steps is not None and args.max_steps <= 0:
+    parser.error(f"--max-steps must be positive, got {args.max_steps}")
   for flag, path in (("--table", args.table), ("--json", args.json)):
     if path and (problem := output_problem(path)):
       parser.error(f"{flag} {path}: {problem}")
@@ -100,8 +108,8 @@ def _route_env(config, split: str):
 
 
 def _rows(parser, args) -> list[tuple]:
-  """(name, env, policy(obs, *params), params, run folder or None, checkpoint step) of
-  everything to score; rows that share an env and a policy share one compiled rollout."""
+  """(name, env, policy(obs, *params), params, run folder or None, checkpoint step) of the
+  runs and the reference; rows that share an env and a policy share one compiled rollout."""
   rows = []
   if args.reference:
     env = envs.make("CarTrack", {"obs": "sensor"}, held_out=True, wrap=False)
@@ -117,23 +125,40 @@ def _rows(parser, args) -> list[tuple]:
       parser.error(f"--run {run}: {e}")
     name = f"{config.algo.upper()} {config.obs} ({Path(run).name})"
     rows.append((name, env, policy, (), run, step))
+  return rows
+
+
+def _agent_files(parser, args) -> list[tuple]:
+  """(path, config, env) of each kept-agents file, its seeds' agents checked before any
+  compile."""
+  files = []
   for path in args.agents:
     try:
       config = agent_file.config_of(path)
       env = _route_env(config, args.split)
-      policy = None  # one per file: its seeds share the compiled rollout
       for i in range(config.num_seeds):
-        agent, state, _ = agent_file.load(path, env, i, args.agent)
-        policy = policy or functools.partial(_act, agent)
-        name = f"{config.algo.upper()} {config.obs} ({Path(path).stem}, seed {config.seed + i})"
-        rows.append((name, env, policy, (state,), None, None))
+        agent_file.load(path, env, i, args.agent)
     except (FileNotFoundError, ValueError) as e:
       parser.error(f"--agents {path}: {e}")
-  return rows
+    files.append((path, config, env))
+  return files
 
 
-def _act(agent, obs, state):
-  return agent.act(state, obs, jax.random.PRNGKey(0), deterministic=True)
+def _score_agent_files(files, args) -> list[tuple[str, dict]]:
+  """Every seed of each kept-agents file in one compiled rollout, the one Table I scores
+  them with (`eval.agents.rollout_route_sets`): (name, summary) per seed."""
+  results = []
+  for path, config, env in files:
+    start = time.perf_counter()
+    per_seed = rollout_route_sets(
+      path, config, {"routes": env}, args.routes, args.max_steps, (args.agent,)
+    )["routes"][args.agent]
+    seconds = time.perf_counter() - start
+    for i in range(config.num_seeds):
+      summary = {**evaluate.summarize(seed_slice(per_seed, i)), "seconds": seconds}
+      name = f"{config.algo.upper()} {config.obs} ({Path(path).stem}, seed {config.seed + i})"
+      results.append((name, summary))
+  return results
 
 
 def _score(rollout, params: tuple) -> tuple[dict, dict]:
@@ -144,23 +169,28 @@ def _score(rollout, params: tuple) -> tuple[dict, dict]:
   return summary, per_route
 
 
+def _print(name: str, summary: dict) -> None:
+  print(
+    f"{name}: RMSE {summary['rmse_mean']:.3f} m (min {summary['rmse_min']:.3f}, max "
+    f"{summary['rmse_max']:.3f}, std {summary['rmse_std']:.3f}), route completion "
+    f"{100 * summary['route_completion']:.1f}%, goal {100 * summary['goal_rate']:.0f}%"
+  )
+
+
 def main(argv=None):
   parser = _parser()
   args = parser.parse_args(argv)
   _check_args(parser, args)
   results = []
   rollouts = {}
-  for name, env, policy, params, run, step in _rows(parser, args):
+  rows, files = _rows(parser, args), _agent_files(parser, args)
+  for name, env, policy, params, run, step in rows:
     key = (id(env), id(policy))
     if key not in rollouts:
-      rollouts[key] = evaluate.make_rollout(env, policy, args.routes)
+      rollouts[key] = evaluate.make_rollout(env, policy, args.routes, args.max_steps)
     summary, per_route = _score(rollouts[key], params)
     results.append((name, summary))
-    print(
-      f"{name}: RMSE {summary['rmse_mean']:.3f} m (min {summary['rmse_min']:.3f}, max "
-      f"{summary['rmse_max']:.3f}, std {summary['rmse_std']:.3f}), route completion "
-      f"{100 * summary['route_completion']:.1f}%, goal {100 * summary['goal_rate']:.0f}%"
-    )
+    _print(name, summary)
     if run is not None:
       folder = Path(args.out) / Path(run).resolve().name if args.out else Path(run)
       name = "eval" if args.split == "held-out" else "eval_train"
@@ -176,6 +206,9 @@ def main(argv=None):
         "device": str(jax.devices()[0]),
       }
       _write(parser, evaluate.write_json, folder / f"{name}.json", payload)
+  for name, summary in _score_agent_files(files, args):
+    results.append((name, summary))
+    _print(name, summary)
   if args.table:
     _write(parser, write_atomic, args.table, evaluate.markdown_table(results))
     print(f"wrote {args.table}")

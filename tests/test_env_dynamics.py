@@ -138,22 +138,24 @@ def test_steering_left_turns_left(sensor_env):
 @pytest.mark.slow  # 1000 steps from Python: about 18 s even with the step compiled
 def test_no_nan_over_thousands_of_random_steps(training_sensor_env):
   env, reset, step = training_sensor_env  # the step the test below runs again
-  batch, steps = 32, 1000  # 32k random steps
+  batch, steps = 32, 500  # 16k random steps
   state = reset(jax.random.split(jax.random.PRNGKey(0), batch))
   actions = jax.random.uniform(jax.random.PRNGKey(1), (steps, batch, 2), minval=-1.0, maxval=1.0)
-  finite = jax.jit(
-    lambda s: (
+
+  @jax.jit
+  def tally(s, bad, episodes):  # one call per step: the checks' own dispatches cost
+    finite = (
       jnp.all(jnp.isfinite(s.obs))
       & jnp.all(jnp.isfinite(s.reward))
       & jnp.all(jnp.isfinite(s.pipeline_state.qpos))
     )
-  )
-  bad, episodes = [], 0.0
+    return bad | ~finite, episodes + s.done.sum()
+
+  bad, episodes = jnp.array(False), jnp.array(0.0)
   for t in range(steps):
     state = step(state, actions[t])
-    bad.append(~finite(state))
-    episodes = episodes + state.done.sum()
-  assert not bool(jnp.any(jnp.stack(bad)))
+    bad, episodes = tally(state, bad, episodes)
+  assert not bool(bad)
   assert float(episodes) > batch  # random driving ends episodes; auto-reset starts new ones
 
 

@@ -167,7 +167,7 @@ def full_disk_at(monkeypatch, run, at):
 def fake_rollout(run, moves):
   """evaluate.make_rollout's stand-in: while it 'drives', the trainer saves a newer step."""
 
-  def make_rollout(env, policy, num_routes):
+  def make_rollout(env, policy, num_routes, max_steps=None):
     def rollout():
       shutil.copytree(run / "checkpoints" / "640", run / "checkpoints" / "960")
       moves.append(960)

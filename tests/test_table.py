@@ -227,17 +227,18 @@ def test_small_table_end_to_end(tmp_path):
   again = json.loads((out / "parts/sac-sensor.s0-1.json").read_text())
   assert [s["summary"] for s in again["eval"]] == [s["summary"] for s in before["eval"]]
   assert again["train_map"] == before["train_map"] and again["scored"]["device"]
-  # `python -m eval --agents` scores the same kept agents, one row per seed.
+  # `python -m eval --agents` scores the same kept agents, one row per seed, with the table's
+  # program (no compile of its own): the table's numbers.
   from eval.__main__ import main as eval_main
 
-  eval_main(["--agents", str(agents), "--routes", "4", "--json", str(tmp_path / "kept.json")])
-  kept = json.loads((tmp_path / "kept.json").read_text())["rows"]
-  assert [r["routes"] for r in kept] == [4, 4] and kept[0]["rmse_mean"] != kept[1]["rmse_mean"]
-  assert all(np.isfinite(r["rmse_mean"]) for r in kept)
-  # The scoring bench times the same scoring (the part's compiled program: no compile of its
-  # own) and records what it scored.
   e = protocol.SMALL_PROTOCOL["eval"]
   argv = ["--agents", str(agents), "--routes", str(e["routes"]), "--max-steps", str(e["max_steps"])]
+  eval_main([*argv, "--json", str(tmp_path / "kept.json")])
+  kept = json.loads((tmp_path / "kept.json").read_text())["rows"]
+  assert [r["routes"] for r in kept] == [4, 4]
+  assert [r["rmse_mean"] for r in kept] == [s["summary"]["rmse_mean"] for s in part["eval"]]
+  # The scoring bench times the same scoring (the part's compiled program) and records what
+  # it scored.
   bench_out = tmp_path / "bench_scoring.json"
   assert (
     bench_scoring.main(argv + ["--cases", "per_agent_set_until_done", "--out", str(bench_out)]) == 0

@@ -19,8 +19,9 @@ from pathlib import Path
 import numpy as np
 
 from eval import provenance
+from eval.agents import rollout_route_sets
 from eval.bench.common import machine_info
-from eval.table.scoring import READINGS, reading_env, rollout_route_sets
+from eval.table.scoring import READINGS, reading_env
 from rsdrl import agent_file
 
 CASES = {  # name: (one_batch, until_done)

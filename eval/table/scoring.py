@@ -1,17 +1,15 @@
-"""Scoring a run's seeds: every seed's agent driving the same routes in one compiled, vmapped
-rollout, and the per-seed results a part records (summary, discounted return, route traces)."""
+"""Scoring a part's seeds on its readings' routes (through `eval.agents.rollout_route_sets`, one
+compiled rollout), and the per-seed results a part records (summary, discounted return, route
+traces)."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import jax
 import numpy as np
 
 from eval import evaluate
-from rsdrl import agent_file
-from rsdrl.agent_load import load_agent
-from rsdrl.cpu import cpu_step_chunk
+from eval.agents import rollout_route_sets, seed_slice
 
 READINGS = ("held_out", "train_map")  # the route sets a part is scored on (see ``reading_env``)
 
@@ -27,93 +25,11 @@ def reading_env(config, reading: str):
   raise ValueError(f"unknown reading {reading!r}; valid: {', '.join(READINGS)}")
 
 
-def _load(source: Path, env, seed: int, which: str):
-  """One seed's agent from a run folder or a kept-agents file (``rsdrl.agent_file``)."""
-  if Path(source).is_file():
-    return agent_file.load(source, env, seed, which)
-  return load_agent(source, env, seed, which)
-
-
 def discounted_returns(reward, alive, discounts) -> dict:
   """{gamma: per-route sum_t gamma^t r_t over the route's steps} from (R, T) traces."""
   reward = np.where(np.asarray(alive) > 0, np.asarray(reward, np.float64), 0.0)
   t = np.arange(reward.shape[1])
   return {g: (reward * float(g) ** t).sum(1) for g in discounts}
-
-
-def rollout_seeds(
-  run_dir: Path, config, env, routes: int, max_steps, which: tuple[str, ...] = ("final",)
-) -> dict[str, dict]:
-  """Every seed's agent of a run driving ``routes`` routes of ``env`` with the per-step traces,
-  for each agent set in ``which`` ("final": the newest checkpoint, "val_best": the
-  validation-best agents): ``{which: host arrays with a leading seed axis}``."""
-  return rollout_route_sets(run_dir, config, {"": env}, routes, max_steps, which)[""]
-
-
-def rollout_route_sets(
-  source: Path,
-  config,
-  route_envs: dict,
-  routes: int,
-  max_steps,
-  which=("final",),
-  one_batch: bool | None = None,
-  until_done: bool = True,
-) -> dict[str, dict[str, dict]]:
-  """``rollout_seeds`` on the routes of each env of ``route_envs`` ({name: env}, envs of one
-  config but their layouts): ``{name: {which: per-seed arrays}}``. One trace and one compile
-  serve every agent set and every route set (the agents differ only in their parameters, the
-  route sets only in their layouts, both passed as arguments; road maps grown to one size): one
-  run per route set, the agent sets side by side (``one_batch``, by default off a CPU; False:
-  one run per agent set too). ``until_done``: `eval.evaluate.make_rollout`'s."""
-  which = (which,) if isinstance(which, str) else tuple(which)
-  if not which:
-    raise ValueError('rollout_seeds needs at least one agent set ("final", "val_best")')
-  first = next(iter(route_envs.values()))
-  loaded = {w: [_load(source, first, i, w) for i in range(config.num_seeds)] for w in which}
-  agent, template, _ = loaded[which[0]][0]
-  # Each load builds its own template, whose static fields need not compare equal: stack the
-  # leaves into the first seed's structure, the same for every set (so one trace serves all).
-  treedef = jax.tree.structure(template)
-  states = {
-    w: jax.tree.unflatten(
-      treedef, [jax.numpy.stack(x) for x in zip(*(jax.tree.leaves(s) for _, s, _ in seeds))]
-    )
-    for w, seeds in loaded.items()
-  }
-  key = jax.random.PRNGKey(0)
-  policy = lambda obs, state: agent.act(state, obs, key, deterministic=True)  # noqa: E731
-  rollout = evaluate.make_rollout(
-    first, policy, routes, max_steps, trace=True, until_done=until_done
-  )
-  per_seed = jax.vmap(rollout.run, in_axes=(None, 0))
-  data = {
-    name: rollout.data if env is first else evaluate.route_data(env, routes)
-    for name, env in route_envs.items()
-  }
-  data = evaluate.common_road_maps(data)
-  if one_batch is None:  # a GPU steps a larger batch in about the time; a CPU does not
-    one_batch = jax.default_backend() != "cpu"  # (docs/perf_notes.md, "Scoring a part")
-  batch = routes * config.num_seeds * len(states)
-  if jax.default_backend() == "cpu" and cpu_step_chunk(getattr(first, "nv", None), batch, 1):
-    one_batch = False  # past the CPU's LAPACK limit in one batch (rsdrl.cpu)
-  if not one_batch:
-    run = jax.jit(per_seed)
-    return {n: {w: jax.device_get(run(d, s)) for w, s in states.items()} for n, d in data.items()}
-  # The agent sets side by side: one run of the compiled rollout per route set.
-  stack = lambda trees: jax.tree.map(lambda *x: jax.numpy.stack(x), *trees)  # noqa: E731
-  run = jax.jit(jax.vmap(per_seed, in_axes=(None, 0)))
-  both = stack(list(states.values()))
-  out = {}
-  for name, d in data.items():
-    res = jax.device_get(run(d, both))
-    out[name] = {w: jax.tree.map(lambda x, j=j: x[j], res) for j, w in enumerate(states)}
-  return out
-
-
-def seed_slice(per_seed: dict, i: int) -> dict:
-  """Seed ``i``'s arrays of a ``rollout_seeds`` result."""
-  return {k: np.asarray(v[i]) for k, v in per_seed.items()}
 
 
 def evaluate_run(

@@ -20,7 +20,8 @@ import jax
 import numpy as np
 
 from eval import evaluate, provenance
-from eval.table.scoring import discounted_returns, rollout_seeds, seed_slice
+from eval.agents import rollout_route_sets, seed_slice
+from eval.table.scoring import discounted_returns
 from rsdrl import checkpoint
 from rsdrl import val_best as val_best_lib
 
@@ -28,7 +29,7 @@ DISCOUNTS = (0.99, 0.995, 0.998, 0.999, 1.0)
 
 
 def agent_summary(per_route: dict, discounts) -> dict:
-  """Means over the routes of one agent's rollout (a `rollout_seeds` seed slice)."""
+  """Means over the routes of one agent's rollout (a `seed_slice` of `rollout_route_sets`)."""
   returns = discounted_returns(per_route["reward"], per_route["alive"], discounts)
   goal = np.asarray(per_route["goal_reached"]) > 0.5
   return {
@@ -53,9 +54,19 @@ def compare(
     )
   meta = found[0]
   discounts = tuple(sorted({*discounts, config.discount}))
-  env = evaluate.held_out_env(config, validation=True)
+  # The validation routes, driven by the scoring's program (the held-out env's: the two differ
+  # only in their layouts, which enter as data), so that after a part's scoring nothing compiles.
+  val_env = evaluate.held_out_env(config, validation=True)
   start = time.perf_counter()
-  rollouts = rollout_seeds(run_dir, config, env, routes, max_steps, ("final", "val_best"))
+  rollouts = rollout_route_sets(
+    run_dir,
+    config,
+    {"val": val_env},
+    routes,
+    max_steps,
+    ("final", "val_best"),
+    program_env=evaluate.held_out_env(config),
+  )["val"]
   seeds = []
   for i in range(config.num_seeds):
     entry = {"seed_index": i, "seed": config.seed + i}

@@ -1,0 +1,98 @@
+"""Every seed's agents of a run folder or a kept-agents file driving route sets in one
+compiled, vmapped rollout: the scoring behind Table I, `python -m eval --agents`, the speed
+trade and the scoring bench."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from eval import evaluate
+from rsdrl import agent_file
+from rsdrl.agent_load import load_agent
+from rsdrl.cpu import cpu_step_chunk
+
+
+def load_seed(source: Path, env, seed: int, which: str):
+  """One seed's agent from a run folder or a kept-agents file (``rsdrl.agent_file``)."""
+  if Path(source).is_file():
+    return agent_file.load(source, env, seed, which)
+  return load_agent(source, env, seed, which)
+
+
+def rollout_route_sets(
+  source: Path,
+  config,
+  route_envs: dict,
+  routes: int,
+  max_steps,
+  which=("final",),
+  one_batch: bool | None = None,
+  until_done: bool = True,
+  program_env=None,
+) -> dict[str, dict[str, dict]]:
+  """Every seed's agents of ``source`` (a run folder or its kept-agents file) driving
+  ``routes`` routes of each env of ``route_envs`` ({name: env}, envs of one config but their
+  layouts) with the per-step traces, for each agent set in ``which`` ("final": the newest
+  checkpoint, "val_best": the validation-best agents): ``{name: {which: host arrays with a
+  leading seed axis}}``. One trace and one compile serve every agent set and every route set
+  (the agents differ only in their parameters, the route sets only in their layouts, both
+  passed as arguments; road maps grown to one size): one run per route set, the agent sets
+  side by side (``one_batch``, by default off a CPU; False: one run per agent set too).
+  ``until_done``: `eval.evaluate.make_rollout`'s. ``program_env``: the env whose rollout is
+  compiled (default: the first of ``route_envs``); an env of the same config but its layouts
+  drives the same program, e.g. the held-out one the scoring compiled."""
+  which = (which,) if isinstance(which, str) else tuple(which)
+  if not which:
+    raise ValueError('rollout_route_sets needs at least one agent set ("final", "val_best")')
+  first = next(iter(route_envs.values())) if program_env is None else program_env
+  loaded = {w: [load_seed(source, first, i, w) for i in range(config.num_seeds)] for w in which}
+  agent, template, _ = loaded[which[0]][0]
+  # Each load builds its own template, whose static fields need not compare equal: stack the
+  # leaves into the first seed's structure, the same for every set (so one trace serves all),
+  # as host arrays: a checkpoint restores committed device arrays, a kept-agents file host
+  # ones, and jit compiles a program per argument sharding.
+  treedef = jax.tree.structure(template)
+  states = {
+    w: jax.tree.unflatten(
+      treedef, [np.stack(x) for x in zip(*(jax.tree.leaves(s) for _, s, _ in seeds))]
+    )
+    for w, seeds in loaded.items()
+  }
+  key = jax.random.PRNGKey(0)
+  policy = lambda obs, state: agent.act(state, obs, key, deterministic=True)
+  rollout = evaluate.make_rollout(
+    first, policy, routes, max_steps, trace=True, until_done=until_done
+  )
+  per_seed = jax.vmap(rollout.run, in_axes=(None, 0))
+  data = {
+    name: rollout.data if env is first else evaluate.route_data(env, routes)
+    for name, env in route_envs.items()
+  }
+  # The program's own road map sets the size too, so that its compile serves the route sets.
+  data = evaluate.common_road_maps({**data, None: rollout.data})
+  data.pop(None)
+  if one_batch is None:  # a GPU steps a larger batch in about the time; a CPU does not
+    one_batch = jax.default_backend() != "cpu"  # (docs/perf_notes.md, "Scoring a part")
+  batch = routes * config.num_seeds * len(states)
+  if jax.default_backend() == "cpu" and cpu_step_chunk(getattr(first, "nv", None), batch, 1):
+    one_batch = False  # past the CPU's LAPACK limit in one batch (rsdrl.cpu)
+  if not one_batch:
+    run = jax.jit(per_seed)
+    return {n: {w: jax.device_get(run(d, s)) for w, s in states.items()} for n, d in data.items()}
+  # The agent sets side by side: one run of the compiled rollout per route set.
+  stack = lambda trees: jax.tree.map(lambda *x: jax.numpy.stack(x), *trees)
+  run = jax.jit(jax.vmap(per_seed, in_axes=(None, 0)))
+  both = stack(list(states.values()))
+  out = {}
+  for name, d in data.items():
+    res = jax.device_get(run(d, both))
+    out[name] = {w: jax.tree.map(lambda x, j=j: x[j], res) for j, w in enumerate(states)}
+  return out
+
+
+def seed_slice(per_seed: dict, i: int) -> dict:
+  """Seed ``i``'s arrays of one agent set of a ``rollout_route_sets`` result."""
+  return {k: np.asarray(v[i]) for k, v in per_seed.items()}
