@@ -64,9 +64,14 @@ def test_rollout_stops_once_every_first_episode_ended():
   assert np.all(reward[int(lengths.max()) :] == 0)  # the records it never took
 
 
-def train_probe(config, env, epochs=None):
+def train_probe(config, env, epochs=None, optimized=False):
+  """Trains on the probe env. ``optimized``: the chunk compiles with LLVM's optimisations, which
+  the suite turns off (tests/conftest.py), for a run whose time is its steps, not its compile."""
   trainer = trainer_lib.make_train(config, env)
   state = trainer.init(jax.random.PRNGKey(config.seed))
+  if optimized:
+    options = {"xla_backend_optimization_level": 3}
+    trainer = trainer._replace(chunk=trainer.chunk.lower(state).compile(compiler_options=options))
   for _ in range(epochs or trainer.sizes.num_epochs):
     state, metrics = trainer_lib.run_epoch(trainer, state)
   return trainer, state, jax.device_get(metrics)
@@ -160,7 +165,7 @@ def test_learns_probe_with_fusion(tiny_config, probe, optimum):
     block_strides=(2,),
     augment=True,
   )
-  trainer, state, _ = train_probe(config, probe(obs))
+  trainer, state, _ = train_probe(config, probe(obs), optimized=True)  # 800 conv updates
   agent_state = jax.tree.map(lambda x: x[0], state.seeds.agent)
   act = jax.jit(
     lambda obs: trainer.agent.act(agent_state, obs, jax.random.PRNGKey(0), deterministic=True)

@@ -16,9 +16,12 @@ rewards.png, paths.png, speed_error.png) is rewritten after every part from what
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import tempfile
 from pathlib import Path
+
+import jax
 
 from eval.table.parts import Interrupted, rescore, run_table
 from eval.table.protocol import (
@@ -50,6 +53,12 @@ def _parser() -> argparse.ArgumentParser:
   parser.add_argument("--list", action="store_true", help="list the parts and their status")
   parser.add_argument("--report", action="store_true", help="only rewrite the report")
   parser.add_argument(
+    "--no-compile-cache",
+    action="store_true",
+    help="do not keep compiled programs in RUNS/jax_cache (jax's persistent cache, which lets "
+    "the parts of a row reuse each other's compiles; JAX_COMPILATION_CACHE_DIR, if set, wins)",
+  )
+  parser.add_argument(
     "--rescore",
     action="store_true",
     help="score the done parts again from their kept agents (OUT/agents/), no training",
@@ -72,6 +81,15 @@ def _list(protocol: dict, out: Path, extra: bool) -> int:
         state += ", under other settings (stale)"
     print(f"{p.name:<32} {state}")
   return 0
+
+
+def _compile_cache(args) -> None:
+  """jax's persistent compilation cache in RUNS/jax_cache: the seeds of a row, and a rescore
+  after its parts, compile the same programs (seeds and parameters are arguments)."""
+  if args.no_compile_cache or os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+    return
+  jax.config.update("jax_compilation_cache_dir", str(Path(args.runs) / "jax_cache"))
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
 def main(argv=None) -> int:
@@ -100,6 +118,7 @@ def main(argv=None) -> int:
       check_not_stale(protocol, out, done)
       report(protocol, out)
       return 0
+    _compile_cache(args)
     if args.rescore:
       rescore(protocol, out, args.part)
       return 0
