@@ -139,6 +139,7 @@ def test_parts_and_names():
   assert len(names) == len(set(names))
   assert "sac-sensor.s0-2" in names and "sac-fusion.s0" in names and "ddpg-image.s2" in names
   assert "sac-sensor-world.s0-2" in names and "sac-fusion-rgbd.s0" in names
+  assert "sac-fusion-discount0.999.s2" in names and "sac-sensor-num_obstacles3.s0-2" in names
   rows = {p.row.name for p in protocol.parts(protocol.PAPER_PROTOCOL, extra=False)}
   assert rows == set(protocol.PAPER_TABLE)
   # Rows differ in algo and obs; rows with an image also compute their convs in bf16.
@@ -152,6 +153,12 @@ def test_parts_and_names():
   assert (env["image_height"], env["image_width"], env["camera_depth"]) == (32, 32, False)
   same = ("learning_rate", "replay_capacity", "num_envs", "updates_per_step", "batch_size")
   assert [getattr(fusion, k) for k in same] == [getattr(sensor, k) for k in same]
+  # The extra rows change their one key on top of the protocol's.
+  obstacles = protocol.make_config(protocol.PAPER_PROTOCOL, by_name["sac-fusion-num_obstacles3.s1"])
+  assert dict(obstacles.env_overrides)["num_obstacles"] == 3 and obstacles.discount == 0.99
+  assert dict(obstacles.env_overrides)["image_height"] == 32
+  longer = protocol.make_config(protocol.PAPER_PROTOCOL, by_name["sac-fusion-discount0.999.s0"])
+  assert longer.discount == 0.999 and "num_obstacles" not in dict(longer.env_overrides)
 
 
 @pytest.mark.slow

@@ -142,6 +142,11 @@ EXTRA_ROWS = (
   # Diagnostic row: the discount's horizon against the reward's pay for speed
   # (eval/table/speed_trade.py): does a longer horizon train a slower, more accurate agent?
   Row("sac", "sensor", note="discount 0.999", config=(("discount", 0.999),)),
+  Row("sac", "fusion", note="discount 0.999", config=(("discount", 0.999),)),
+  # Obstacles on every route, in training and scoring: the reward has a collision term, and
+  # only the camera sees an obstacle.
+  Row("sac", "sensor", (("num_obstacles", 3),), "3 obstacles per route"),
+  Row("sac", "fusion", (("num_obstacles", 3),), "3 obstacles per route"),
 )
 
 
