@@ -2,7 +2,9 @@
 seed's final and validation-best agents (a kept-agents file) on the held-out and training-map
 routes, as a part scores them, per way of running them: one program run per route set and agent
 set, or per route set with the agent sets side by side; each to the routes' end or for all
-``max_steps`` steps.
+``max_steps`` steps. With more than one case, each runs in a fresh Python process, so that
+none pays for (or is spared) the process's one-time costs, as a part's scoring is its process's
+first.
 
     python -m eval.bench.scoring --agents docs/results/table1/agents/ddpg-image.s1.msgpack \
         --out docs/results/bench_cpu_scoring.json
@@ -12,7 +14,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -53,6 +57,17 @@ def time_case(agents: Path, routes: int, max_steps, one_batch: bool, until_done:
   }
 
 
+def time_case_fresh(args, name: str) -> dict:
+  """`time_case` of one case in a new Python process (this command, ``--cases name``)."""
+  with tempfile.TemporaryDirectory() as tmp:
+    out = Path(tmp) / "case.json"
+    argv = ["--agents", str(args.agents), "--routes", str(args.routes), "--cases", name]
+    argv += [] if args.max_steps is None else ["--max-steps", str(args.max_steps)]
+    cmd = [sys.executable, "-m", "eval.bench.scoring", *argv, "--out", str(out)]
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+    return json.loads(out.read_text())["cases"][name]
+
+
 def main(argv=None) -> int:
   p = argparse.ArgumentParser(prog="python -m eval.bench.scoring", description=__doc__)
   p.add_argument("--agents", type=Path, required=True, help="a kept-agents file (.msgpack)")
@@ -70,10 +85,14 @@ def main(argv=None) -> int:
     "agents": str(args.agents),
     "routes": args.routes,
     "max_steps": args.max_steps,
+    "fresh_process_per_case": len(args.cases) > 1,
     "cases": {},
   }
   for name in args.cases:
-    row = time_case(args.agents, args.routes, args.max_steps, *CASES[name])
+    if payload["fresh_process_per_case"]:
+      row = time_case_fresh(args, name)
+    else:
+      row = time_case(args.agents, args.routes, args.max_steps, *CASES[name])
     payload["cases"][name] = row
     print(f"{name:30s} {row['seconds']:7.1f} s  longest route {row['longest_route_steps']} steps")
     provenance.write_atomic(args.out, json.dumps(payload, indent=1) + "\n")
