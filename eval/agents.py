@@ -50,47 +50,64 @@ def rollout_route_sets(
   first = next(iter(route_envs.values())) if program_env is None else program_env
   loaded = {w: [load_seed(source, first, i, w) for i in range(config.num_seeds)] for w in which}
   agent, template, _ = loaded[which[0]][0]
+  if one_batch is None:  # a GPU steps a larger batch in about the time; a CPU does not
+    one_batch = jax.default_backend() != "cpu"  # (docs/perf_notes.md, "Scoring a part")
+  batch = routes * config.num_seeds * len(which)
+  if jax.default_backend() == "cpu" and cpu_step_chunk(getattr(first, "nv", None), batch, 1):
+    one_batch = False  # past the CPU's LAPACK limit in one batch (rsdrl.cpu)
+  program = _program(first, agent, config, routes, max_steps, until_done, one_batch)
   # Each load builds its own template, whose static fields need not compare equal: stack the
-  # leaves into the first seed's structure, the same for every set (so one trace serves all),
-  # as host arrays: a checkpoint restores committed device arrays, a kept-agents file host
-  # ones, and jit compiles a program per argument sharding.
-  treedef = jax.tree.structure(template)
+  # leaves into one structure, the program's first (so one trace serves every set and every
+  # later call), as host arrays: a checkpoint restores committed device arrays, a kept-agents
+  # file host ones, and jit compiles a program per argument sharding.
+  treedef = program.setdefault("treedef", jax.tree.structure(template))
   states = {
     w: jax.tree.unflatten(
       treedef, [np.stack(x) for x in zip(*(jax.tree.leaves(s) for _, s, _ in seeds))]
     )
     for w, seeds in loaded.items()
   }
-  key = jax.random.PRNGKey(0)
-  policy = lambda obs, state: agent.act(state, obs, key, deterministic=True)
-  rollout = evaluate.make_rollout(
-    first, policy, routes, max_steps, trace=True, until_done=until_done
-  )
-  per_seed = jax.vmap(rollout.run, in_axes=(None, 0))
+  run, program_data = program["run"], program["data"]
   data = {
-    name: rollout.data if env is first else evaluate.route_data(env, routes)
+    name: program_data if env is first else evaluate.route_data(env, routes)
     for name, env in route_envs.items()
   }
   # The program's own road map sets the size too, so that its compile serves the route sets.
-  data = evaluate.common_road_maps({**data, None: rollout.data})
+  data = evaluate.common_road_maps({**data, None: program_data})
   data.pop(None)
-  if one_batch is None:  # a GPU steps a larger batch in about the time; a CPU does not
-    one_batch = jax.default_backend() != "cpu"  # (docs/perf_notes.md, "Scoring a part")
-  batch = routes * config.num_seeds * len(states)
-  if jax.default_backend() == "cpu" and cpu_step_chunk(getattr(first, "nv", None), batch, 1):
-    one_batch = False  # past the CPU's LAPACK limit in one batch (rsdrl.cpu)
   if not one_batch:
-    run = jax.jit(per_seed)
     return {n: {w: jax.device_get(run(d, s)) for w, s in states.items()} for n, d in data.items()}
   # The agent sets side by side: one run of the compiled rollout per route set.
   stack = lambda trees: jax.tree.map(lambda *x: jax.numpy.stack(x), *trees)
-  run = jax.jit(jax.vmap(per_seed, in_axes=(None, 0)))
   both = stack(list(states.values()))
   out = {}
   for name, d in data.items():
     res = jax.device_get(run(d, both))
     out[name] = {w: jax.tree.map(lambda x, j=j: x[j], res) for j, w in enumerate(states)}
   return out
+
+
+# The scoring programs of this process, by what they are built from: a part's scoring, its
+# re-scoring, `python -m eval --agents` and the speed trade of one run drive the same program
+# (jit keeps one compile per argument shape) instead of tracing and compiling it again.
+_PROGRAMS: dict = {}
+
+
+def _program(env, agent, config, routes: int, max_steps, until_done: bool, one_batch: bool):
+  """{"run": the jitted rollout over seeds [and agent sets], "data": its routes' data} of
+  agents of ``config`` on ``env``'s routes, built once per process for equal envs, configs
+  and settings."""
+  key = (type(env), env.config, config, routes, max_steps, until_done, one_batch)
+  if key not in _PROGRAMS:
+    policy_key = jax.random.PRNGKey(0)
+    policy = lambda obs, state: agent.act(state, obs, policy_key, deterministic=True)
+    rollout = evaluate.make_rollout(
+      env, policy, routes, max_steps, trace=True, until_done=until_done
+    )
+    per_seed = jax.vmap(rollout.run, in_axes=(None, 0))
+    run = jax.jit(jax.vmap(per_seed, in_axes=(None, 0)) if one_batch else per_seed)
+    _PROGRAMS[key] = {"run": run, "data": rollout.data}
+  return _PROGRAMS[key]
 
 
 def seed_slice(per_seed: dict, i: int) -> dict:
