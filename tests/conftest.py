@@ -1,5 +1,6 @@
 """Shared fixtures: tiny configs and the probe env (tests/probe_env.py)."""
 
+import importlib.metadata
 import os
 import sys
 
@@ -12,11 +13,17 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", "/tmp/rsdrl-test-jax-cache")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 # The suite's programs run a few steps each, so their compile time dominates: XLA compiles them
-# without LLVM's optimisations (in every worker and subprocess; same results within the golden
-# runs' tolerance). A user's XLA_FLAGS that set the level win.
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-  flags = os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
-  os.environ["XLA_FLAGS"] = flags.strip()
+# without LLVM's optimisations and, where jaxlib still has the flag (XLA aborts on an unknown
+# one, and later versions drop it), with its older CPU fusion code instead of the MLIR fusion
+# emitters, which compile an MJX step faster (docs/perf_notes.md, "The test suite"). Both hold in every worker and
+# subprocess, with the same results within the golden runs' tolerance; a user's XLA_FLAGS that
+# set either win.
+_SUITE_XLA_FLAGS = {"xla_backend_optimization_level": "0"}
+if importlib.metadata.version("jaxlib").split(".")[:2] == ["0", "10"]:
+  _SUITE_XLA_FLAGS["xla_cpu_use_fusion_emitters"] = "false"
+for _name, _value in _SUITE_XLA_FLAGS.items():
+  if _name not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --{_name}={_value}".strip()
 
 import jax  # noqa: E402  (after the cache settings, which jax reads on import)
 
@@ -135,20 +142,22 @@ if os.environ.get("RSDRL_COMPILE_LOG"):
 # that no long file is left to run alone at the end while the other worker idles.
 LONGEST_FIRST = (
   "test_table.py",
-  "test_learning.py",
   "test_brax.py",
   "test_golden.py",
   "test_train_cli.py",
-  "test_env_dynamics.py",
+  "test_learning.py",
   "test_api.py",
-  "test_env_camera.py",
-  "test_bench.py",
   "test_sharding.py",
+  "test_bench.py",
+  "test_env_camera.py",
+  "test_env_dynamics.py",
+  "test_networks.py",
   "test_agents.py",
   "test_video.py",
   "test_run_folder.py",
-  "test_networks.py",
   "test_env_tracks.py",
+  "test_camera.py",
+  "test_replay.py",
 )
 
 
