@@ -15,9 +15,9 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 # The suite's programs run a few steps each, so their compile time dominates: XLA compiles them
 # without LLVM's optimisations and, where jaxlib still has the flag (XLA aborts on an unknown
 # one, and later versions drop it), with its older CPU fusion code instead of the MLIR fusion
-# emitters, which compile an MJX step faster (docs/perf_notes.md, "The test suite"). Both hold in every worker and
-# subprocess, with the same results within the golden runs' tolerance; a user's XLA_FLAGS that
-# set either win.
+# emitters, which compile an MJX step faster (docs/perf_notes.md, "The test suite"). Both hold
+# in every worker and subprocess, with the same results within the golden runs' tolerance; a
+# user's XLA_FLAGS that set either win.
 _SUITE_XLA_FLAGS = {"xla_backend_optimization_level": "0"}
 if importlib.metadata.version("jaxlib").split(".")[:2] == ["0", "10"]:
   _SUITE_XLA_FLAGS["xla_cpu_use_fusion_emitters"] = "false"
