@@ -18,6 +18,7 @@ Lateral offsets are signed, positive to the left of the driving direction.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -97,7 +98,14 @@ def layout_seeds(split: str, count: int) -> np.ndarray:
 
 def bank(seeds, **kwargs) -> Track:
   """A batch of layouts (leading axis = layout), computed once and put on the device."""
-  return jax.jit(jax.vmap(lambda s: generate(s, **kwargs)))(jnp.asarray(seeds, jnp.int32))
+  return _bank(jnp.asarray(seeds, jnp.int32), tuple(sorted(kwargs.items())))
+
+
+# One jitted program per bank size and layout settings for the whole process: an env builds
+# its bank twice (its layouts and its road maps), and a run builds several envs.
+@functools.partial(jax.jit, static_argnums=1)
+def _bank(seeds: jax.Array, kwargs: tuple) -> Track:
+  return jax.vmap(lambda s: generate(s, **dict(kwargs)))(seeds)
 
 
 def take(tracks: Track, index: jax.Array) -> Track:
@@ -254,6 +262,14 @@ def build_road_map(
   size = int(np.ceil(float(jnp.max(hi - lo)) / resolution)) + 1
   n = tracks.points.shape[1]
   offsets = jnp.arange(size, dtype=jnp.float32) * resolution
+  field = _road_fields(tracks, lo, offsets, n, float(clip))
+  return RoadMap(field, lo.astype(jnp.float32), float(resolution))
+
+
+# One jitted program per bank and map size for the whole process (see `_bank`).
+@functools.partial(jax.jit, static_argnums=(3, 4))
+def _road_fields(tracks: Track, lo: jax.Array, offsets: jax.Array, n: int, clip: float):
+  size = offsets.shape[0]
 
   def one(track, origin):
     def row(y):
@@ -263,8 +279,7 @@ def build_road_map(
 
     return jax.lax.map(row, offsets)  # (G rows = y, G cols = x, 2)
 
-  field = jax.jit(jax.vmap(one))(tracks, lo)
-  return RoadMap(field, lo.astype(jnp.float32), float(resolution))
+  return jax.vmap(one)(tracks, lo)
 
 
 def pad_road_field(field: jax.Array, size: int) -> jax.Array:
