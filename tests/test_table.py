@@ -253,6 +253,10 @@ def test_small_table_end_to_end(tmp_path):
   timed = json.loads(bench_out.read_text())
   timing = timed["cases"]["per_agent_set_until_done"]
   assert timed["machine"]["backend"] == "cpu" and timing["seconds"] > 0
+  # The rollout was compiled by the part's scoring: what the bench's own compile events saw is
+  # at most the eager ops of building the route sets (a rollout's compile takes seconds here).
+  assert timing["compile_seconds"].get("backend_compile_duration", 0.0) < 1.0
+  assert timing["seconds_again"] > 0
   assert (timing["route_sets"], timing["agent_sets"], timing["seeds"]) == (2, 2, 2)
   held_out = np.mean([s["summary"]["rmse_mean"] for s in part["eval"]])  # over seeds and routes
   assert timing["held_out_final_rmse_mean"] == pytest.approx(held_out, rel=1e-5)

@@ -4,7 +4,8 @@ routes, as a part scores them, per way of running them: one program run per rout
 set, or per route set with the agent sets side by side; each to the routes' end or for all
 ``max_steps`` steps. With more than one case, each runs in a fresh Python process, so that
 none pays for (or is spared) the process's one-time costs, as a part's scoring is its process's
-first.
+first. Each case also records where that one-time cost goes: jax's tracing, lowering and XLA
+compile seconds (its monitoring events) and the same scoring run again in the process.
 
     python -m eval.bench.scoring --agents docs/results/table1/agents/ddpg-image.s1.msgpack \
         --out docs/results/bench_cpu_scoring.json
@@ -18,8 +19,11 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections import defaultdict
+from contextlib import contextmanager
 from pathlib import Path
 
+import jax.monitoring
 import numpy as np
 
 from eval import provenance
@@ -36,19 +40,44 @@ CASES = {  # name: (one_batch, until_done)
 }
 
 
+@contextmanager
+def compile_seconds():
+  """{event: summed seconds} of jax's compile-stage duration events (tracing, lowering to
+  MLIR, XLA's compile, named by the event's last part) while the block runs."""
+  totals = defaultdict(float)
+
+  def listen(event, seconds, **_):
+    if event.startswith("/jax/core/compile/"):
+      totals[event.rsplit("/", 1)[-1]] += seconds
+
+  jax.monitoring.register_event_duration_secs_listener(listen)
+  try:
+    yield totals
+  finally:
+    jax.monitoring.unregister_event_duration_listener(listen)
+
+
 def time_case(agents: Path, routes: int, max_steps, one_batch: bool, until_done: bool) -> dict:
-  """Wall seconds of one scoring (load, compile and run) and what it computed."""
+  """Wall seconds of one scoring (load, compile and run), the compile stages' share of them,
+  the same scoring again in this process, and what it computed."""
   config = agent_file.config_of(agents)
   route_envs = {r: reading_env(config, r) for r in READINGS}
   which = ("final", "val_best")
-  t0 = time.perf_counter()
-  out = rollout_route_sets(
+  score = lambda: rollout_route_sets(
     agents, config, route_envs, routes, max_steps, which, one_batch, until_done
   )
-  seconds = time.perf_counter() - t0
+  with compile_seconds() as compile_s:
+    t0 = time.perf_counter()
+    out = score()
+    seconds = time.perf_counter() - t0
+  t0 = time.perf_counter()
+  score()
+  again = time.perf_counter() - t0
   held_out = out["held_out"]["final"]
   return {
     "seconds": seconds,
+    "compile_seconds": {k: round(v, 3) for k, v in sorted(compile_s.items())},
+    "seconds_again": again,
     "route_sets": len(route_envs),
     "agent_sets": len(which),
     "seeds": config.num_seeds,
@@ -94,7 +123,11 @@ def main(argv=None) -> int:
     else:
       row = time_case(args.agents, args.routes, args.max_steps, *CASES[name])
     payload["cases"][name] = row
-    print(f"{name:30s} {row['seconds']:7.1f} s  longest route {row['longest_route_steps']} steps")
+    xla = row["compile_seconds"].get("backend_compile_duration", 0.0)
+    print(
+      f"{name:30s} {row['seconds']:7.1f} s (XLA compile {xla:.1f} s, again "
+      f"{row['seconds_again']:.1f} s)  longest route {row['longest_route_steps']} steps"
+    )
     provenance.write_atomic(args.out, json.dumps(payload, indent=1) + "\n")
   print(f"wrote {args.out}")
   return 0
