@@ -3,11 +3,15 @@
 import importlib.util
 import json
 import os
+import time
 
+import jax
+import jax.numpy as jnp
 import pytest
 
 from eval.bench import __main__ as bench
 from eval.bench import common, learner, time_to_agent, vs_brax
+from eval.bench.scoring import _union_seconds, compile_seconds
 
 
 def test_bench_tiny_writes_the_schema(tmp_path):
@@ -405,3 +409,17 @@ def test_bench_plan_parts_parse(tmp_path):
     bench.parse_args(bench_plan.PARTS["profile"][2] + ["--out", str(tmp_path / "p.json")]).profile
     == 10
   )
+
+
+def test_scoring_bench_counts_nested_compile_stages_once():
+  """The scoring bench's split of a scoring's one-time cost: a stage's seconds are the union
+  of its events' intervals (a nested jit's trace lies inside its caller's)."""
+  assert _union_seconds([(0.0, 2.0), (1.0, 3.0), (5.0, 6.0)]) == 4.0
+  assert _union_seconds([(0.0, 10.0), (2.0, 3.0)]) == 10.0 and _union_seconds([]) == 0.0
+  inner = jax.jit(lambda x: jnp.sin(x) * 3.0)
+  start = time.perf_counter()
+  with compile_seconds() as seconds:
+    jax.jit(lambda x: inner(x) + 1.0)(jnp.arange(7.0)).block_until_ready()
+  wall = time.perf_counter() - start
+  assert 0 < seconds["jaxpr_trace_duration"] <= wall
+  assert 0 < seconds["backend_compile_duration"] <= wall

@@ -42,19 +42,32 @@ CASES = {  # name: (one_batch, until_done)
 
 @contextmanager
 def compile_seconds():
-  """{event: summed seconds} of jax's compile-stage duration events (tracing, lowering to
-  MLIR, XLA's compile, named by the event's last part) while the block runs."""
-  totals = defaultdict(float)
+  """{event: seconds} of jax's compile-stage duration events (tracing, lowering to MLIR, XLA's
+  compile, named by the event's last part) while the block runs, filled in when it ends. A
+  nested jit's trace lies inside its caller's: each stage counts the union of its intervals."""
+  spans = defaultdict(list)
+  totals = {}
 
   def listen(event, seconds, **_):
     if event.startswith("/jax/core/compile/"):
-      totals[event.rsplit("/", 1)[-1]] += seconds
+      end = time.perf_counter()
+      spans[event.rsplit("/", 1)[-1]].append((end - seconds, end))
 
   jax.monitoring.register_event_duration_secs_listener(listen)
   try:
     yield totals
   finally:
     jax.monitoring.unregister_event_duration_listener(listen)
+    totals.update({k: _union_seconds(v) for k, v in sorted(spans.items())})
+
+
+def _union_seconds(intervals: list[tuple[float, float]]) -> float:
+  """Total length of the union of (start, end) intervals."""
+  total, reach = 0.0, float("-inf")
+  for start, end in sorted(intervals):
+    total += max(0.0, end - max(start, reach))
+    reach = max(reach, end)
+  return total
 
 
 def time_case(agents: Path, routes: int, max_steps, one_batch: bool, until_done: bool) -> dict:
@@ -76,7 +89,7 @@ def time_case(agents: Path, routes: int, max_steps, one_batch: bool, until_done:
   held_out = out["held_out"]["final"]
   return {
     "seconds": seconds,
-    "compile_seconds": {k: round(v, 3) for k, v in sorted(compile_s.items())},
+    "compile_seconds": {k: round(v, 3) for k, v in compile_s.items()},
     "seconds_again": again,
     "route_sets": len(route_envs),
     "agent_sets": len(which),
