@@ -59,10 +59,12 @@ def rollout(
   zeros = {k: jnp.zeros(batch) for k in state.metrics}
   trace = None
   if record is not None:
-    shapes = jax.eval_shape(lambda s: record(advance(s, alive, zeros, acc)[0], alive * 1.0), state)
+    # A step returns a state of the batch state's shapes (the loop's carry), so the records'
+    # shapes come from the batch state without tracing a step for them.
+    shapes = jax.eval_shape(lambda s: record(s, alive * 1.0), state)
     trace = jax.tree.map(lambda x: jnp.zeros((length, *x.shape), x.dtype), shapes)
   carry = (jnp.int32(0), state, alive, zeros, acc, trace)
-  keep_going = lambda c: (c[0] < length) & (jnp.any(c[2]) | (not until_done))  # noqa: E731
+  keep_going = lambda c: (c[0] < length) & (jnp.any(c[2]) | (not until_done))
   _, state, alive, sums, acc, trace = jax.lax.while_loop(keep_going, body, carry)
   return Rollout(state, alive, sums, acc, trace)
 
