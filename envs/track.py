@@ -260,16 +260,15 @@ def build_road_map(
   lo = jnp.min(tracks.points, axis=1) - margin  # (L, 2)
   hi = jnp.max(tracks.points, axis=1) + margin
   size = int(np.ceil(float(jnp.max(hi - lo)) / resolution)) + 1
-  n = tracks.points.shape[1]
   offsets = jnp.arange(size, dtype=jnp.float32) * resolution
-  field = _road_fields(tracks, lo, offsets, n, float(clip))
+  field = _road_fields(tracks, lo, offsets, float(clip))
   return RoadMap(field, lo.astype(jnp.float32), float(resolution))
 
 
 # One jitted program per bank and map size for the whole process (see `_bank`).
-@functools.partial(jax.jit, static_argnums=(3, 4))
-def _road_fields(tracks: Track, lo: jax.Array, offsets: jax.Array, n: int, clip: float):
-  size = offsets.shape[0]
+@functools.partial(jax.jit, static_argnums=3)
+def _road_fields(tracks: Track, lo: jax.Array, offsets: jax.Array, clip: float):
+  size, n = offsets.shape[0], tracks.points.shape[1]
 
   def one(track, origin):
     def row(y):
