@@ -44,22 +44,66 @@ def rollout_route_sets(
   ``until_done``: `eval.evaluate.make_rollout`'s. ``program_env``: the env whose rollout is
   compiled (default: the first of ``route_envs``); an env of the same config but its layouts
   drives the same program, e.g. the held-out one the scoring compiled."""
+  which = _agent_sets(which)
+  first = next(iter(route_envs.values())) if program_env is None else program_env
+  loaded = {w: [load_seed(source, first, i, w) for i in range(config.num_seeds)] for w in which}
+  program, one_batch = _setup(first, loaded, config, routes, max_steps, until_done, one_batch)
+  states, data = _arguments(program, first, loaded, route_envs, routes)
+  run = program["run"]
+  if not one_batch:
+    return {n: {w: jax.device_get(run(d, s)) for w, s in states.items()} for n, d in data.items()}
+  # The agent sets side by side: one run of the compiled rollout per route set.
+  both, out = _stack(list(states.values())), {}
+  for name, d in data.items():
+    res = jax.device_get(run(d, both))
+    out[name] = {w: jax.tree.map(lambda x, j=j: x[j], res) for j, w in enumerate(states)}
+  return out
+
+
+def compile_route_sets(
+  config, route_envs: dict, routes: int, max_steps, which=("final",), until_done: bool = True
+) -> None:
+  """Traces and compiles the program ``rollout_route_sets`` runs for agents of ``config`` on
+  ``route_envs`` (with its defaults) from agents of zeros, without running it: a later scoring
+  of kept agents of the same shapes in this process starts from the compiled program (e.g.
+  compiled in a thread while the agents train)."""
+  which = _agent_sets(which)
+  first = next(iter(route_envs.values()))
+  loaded = {w: [(*agent_file.zero_state(config, first), config)] * config.num_seeds for w in which}
+  program, one_batch = _setup(first, loaded, config, routes, max_steps, until_done, None)
+  states, data = _arguments(program, first, loaded, route_envs, routes)
+  # Every route set and agent set has the same shapes (road maps grown to one size).
+  agents = _stack(list(states.values())) if one_batch else next(iter(states.values()))
+  program["run"].lower(next(iter(data.values())), agents).compile()
+
+
+def _agent_sets(which) -> tuple[str, ...]:
   which = (which,) if isinstance(which, str) else tuple(which)
   if not which:
     raise ValueError('rollout_route_sets needs at least one agent set ("final", "val_best")')
-  first = next(iter(route_envs.values())) if program_env is None else program_env
-  loaded = {w: [load_seed(source, first, i, w) for i in range(config.num_seeds)] for w in which}
-  agent, template, _ = loaded[which[0]][0]
+  return which
+
+
+def _setup(first, loaded: dict, config, routes: int, max_steps, until_done, one_batch):
+  """(the process's program for these agents on ``first``'s routes, whether it runs the agent
+  sets side by side)."""
+  agent = next(iter(loaded.values()))[0][0]
   if one_batch is None:  # a GPU steps a larger batch in about the time; a CPU does not
     one_batch = jax.default_backend() != "cpu"  # (docs/perf_notes.md, "Scoring a part")
-  batch = routes * config.num_seeds * len(which)
+  batch = routes * config.num_seeds * len(loaded)
   if jax.default_backend() == "cpu" and cpu_step_chunk(getattr(first, "nv", None), batch, 1):
     one_batch = False  # past the CPU's LAPACK limit in one batch (rsdrl.cpu)
-  program = _program(first, agent, config, routes, max_steps, until_done, one_batch)
+  return _program(first, agent, config, routes, max_steps, until_done, one_batch), one_batch
+
+
+def _arguments(program: dict, first, loaded: dict, route_envs: dict, routes: int):
+  """({agent set: the seeds' states stacked}, {route set: its route data}): the program's
+  arguments, in the shapes and types its compile saw."""
   # Each load builds its own template, whose static fields need not compare equal: stack the
   # leaves into one structure, the program's first (so one trace serves every set and every
   # later call), as host arrays: a checkpoint restores committed device arrays, a kept-agents
   # file host ones, and jit compiles a program per argument sharding.
+  template = next(iter(loaded.values()))[0][1]
   treedef = program.setdefault("treedef", jax.tree.structure(template))
   states = {
     w: jax.tree.unflatten(
@@ -67,7 +111,7 @@ def rollout_route_sets(
     )
     for w, seeds in loaded.items()
   }
-  run, program_data = program["run"], program["data"]
+  program_data = program["data"]
   data = {
     name: program_data if env is first else evaluate.route_data(env, routes)
     for name, env in route_envs.items()
@@ -75,16 +119,11 @@ def rollout_route_sets(
   # The program's own road map sets the size too, so that its compile serves the route sets.
   data = evaluate.common_road_maps({**data, None: program_data})
   data.pop(None)
-  if not one_batch:
-    return {n: {w: jax.device_get(run(d, s)) for w, s in states.items()} for n, d in data.items()}
-  # The agent sets side by side: one run of the compiled rollout per route set.
-  stack = lambda trees: jax.tree.map(lambda *x: jax.numpy.stack(x), *trees)
-  both = stack(list(states.values()))
-  out = {}
-  for name, d in data.items():
-    res = jax.device_get(run(d, both))
-    out[name] = {w: jax.tree.map(lambda x, j=j: x[j], res) for j, w in enumerate(states)}
-  return out
+  return states, data
+
+
+def _stack(trees: list):
+  return jax.tree.map(lambda *x: jax.numpy.stack(x), *trees)
 
 
 # The scoring programs of this process, by what they are built from: a part's scoring, its

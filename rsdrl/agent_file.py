@@ -90,11 +90,19 @@ def load(path: Path, env, seed_index: int = 0, which: str = "final"):
     raise ValueError(f"{path} has no {which!r} agents; it has {', '.join(payload['sets'])}")
   if not 0 <= seed_index < config.num_seeds:
     raise ValueError(f"seed_index {seed_index} out of range: {path} has {config.num_seeds} seed(s)")
+  kept = jax.tree.map(lambda x: jnp.asarray(x[seed_index]), payload["sets"][which])
+  agent, state = zero_state(config, env, kept)
+  return agent, state, config
+
+
+def zero_state(config: Config, env, kept: dict | None = None):
+  """(agent module, an agent state of ``config`` on ``env``): zeros, but the entries of
+  ``kept`` (a state dict of ``KEPT`` keys). The structure, shapes and dtypes of what ``load``
+  returns, so a program compiled for one serves the other."""
   agent, shapes = agent_load.template(config, env)
   state = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), serialization.to_state_dict(shapes))
-  kept = jax.tree.map(lambda x: jnp.asarray(x[seed_index]), payload["sets"][which])
-  state.update(kept)
-  return agent, serialization.from_state_dict(shapes, state), config
+  state.update(kept or {})
+  return agent, serialization.from_state_dict(shapes, state)
 
 
-__all__ = ["FORMAT", "KEPT", "config_of", "export", "load", "read", "read_extra"]
+__all__ = ["FORMAT", "KEPT", "config_of", "export", "load", "read", "read_extra", "zero_state"]

@@ -167,7 +167,7 @@ def test_small_table_end_to_end(tmp_path):
   out, runs = tmp_path / "table1", tmp_path / "runs"
   logs = []
   rows = table_parts.run_table(
-    protocol.SMALL_PROTOCOL, out, runs, only=["sac-sensor"], log=logs.append
+    protocol.SMALL_PROTOCOL, out, runs, only=["sac-sensor"], log=logs.append, compile_ahead=True
   )
   for name in (
     "table1.md",
@@ -182,6 +182,12 @@ def test_small_table_end_to_end(tmp_path):
   assert part["seeds"] == [0, 1] and len(part["eval"]) == 2
   assert part["config"]["env_overrides"]["sensor"] == "route"
   assert part["curve"], "no reward curve rows"
+  # The scoring's program was compiled in a thread while the seeds trained: the scoring itself
+  # traced and compiled none of it (about 10 s of tracing and compiles here without; what is
+  # left is the eager ops and shape evaluations of building the route sets and agents).
+  trained = part["trained"]
+  assert trained["scoring_compiled_ahead"]["ok"] and trained["scoring_compiled_ahead"]["seconds"]
+  assert sum(trained["eval_compile_s"].values()) < 2.0, trained["eval_compile_s"]
   # The validations during training (the held-out curve runs the same code, with another env
   # and a key per evaluation; off here, to save its compile): the mean over the seeds, and each
   # seed's own value.

@@ -19,17 +19,15 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections import defaultdict
-from contextlib import contextmanager
 from pathlib import Path
 
-import jax.monitoring
 import numpy as np
 
 from eval import provenance
 from eval.agents import rollout_route_sets
 from eval.bench.common import machine_info
-from eval.table.scoring import READINGS, reading_env
+from eval.compile_events import compile_seconds
+from eval.table.scoring import route_envs_of
 from rsdrl import agent_file
 
 CASES = {  # name: (one_batch, until_done)
@@ -40,41 +38,11 @@ CASES = {  # name: (one_batch, until_done)
 }
 
 
-@contextmanager
-def compile_seconds():
-  """{event: seconds} of jax's compile-stage duration events (tracing, lowering to MLIR, XLA's
-  compile, named by the event's last part) while the block runs, filled in when it ends. A
-  nested jit's trace lies inside its caller's: each stage counts the union of its intervals."""
-  spans = defaultdict(list)
-  totals = {}
-
-  def listen(event, seconds, **_):
-    if event.startswith("/jax/core/compile/"):
-      end = time.perf_counter()
-      spans[event.rsplit("/", 1)[-1]].append((end - seconds, end))
-
-  jax.monitoring.register_event_duration_secs_listener(listen)
-  try:
-    yield totals
-  finally:
-    jax.monitoring.unregister_event_duration_listener(listen)
-    totals.update({k: _union_seconds(v) for k, v in sorted(spans.items())})
-
-
-def _union_seconds(intervals: list[tuple[float, float]]) -> float:
-  """Total length of the union of (start, end) intervals."""
-  total, reach = 0.0, float("-inf")
-  for start, end in sorted(intervals):
-    total += max(0.0, end - max(start, reach))
-    reach = max(reach, end)
-  return total
-
-
 def time_case(agents: Path, routes: int, max_steps, one_batch: bool, until_done: bool) -> dict:
   """Wall seconds of one scoring (load, compile and run), the compile stages' share of them,
   the same scoring again in this process, and what it computed."""
   config = agent_file.config_of(agents)
-  route_envs = {r: reading_env(config, r) for r in READINGS}
+  route_envs = route_envs_of(config)
   which = ("final", "val_best")
   score = lambda: rollout_route_sets(
     agents, config, route_envs, routes, max_steps, which, one_batch, until_done

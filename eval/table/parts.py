@@ -7,6 +7,7 @@ from __future__ import annotations
 import os
 import shutil
 import signal
+import threading
 import time
 from pathlib import Path
 
@@ -14,10 +15,11 @@ import jax
 
 import envs  # first: its quiet mjx import (envs/brax_compat.py)
 from eval import evaluate, provenance
+from eval.compile_events import compile_seconds
 from eval.curves import read_metrics
 from eval.table.protocol import Part, check_not_stale, load_parts, make_config, parts
 from eval.table.report import report
-from eval.table.scoring import evaluate_run
+from eval.table.scoring import compile_scoring, evaluate_run
 from rsdrl import agent_file
 from rsdrl.val_best import read_val_best
 from rsdrl.loop import run
@@ -101,7 +103,38 @@ def _train(config, part: Part, run_dir: Path, time_limit: float | None, log) -> 
   return result, train_s
 
 
-def _score(source: Path, config, protocol: dict) -> dict:
+class _CompileScoring(threading.Thread):
+  """Compiles a part's scoring program (``compile_scoring``) in a thread while the part trains,
+  so that the host's tracing and compile run beside the device's training rather than after
+  it. ``route_envs()`` waits for it and returns the readings' envs, or None if it failed (the
+  scoring then compiles on its own)."""
+
+  def __init__(self, config, protocol: dict, log):
+    super().__init__(name="compile-scoring", daemon=True)
+    self.args, self.log = (config, protocol, _agent_sets(config)), log
+    self.seconds, self._envs = None, None
+    self.start()
+
+  def run(self):
+    start = time.perf_counter()
+    try:
+      self._envs = compile_scoring(*self.args)
+    except Exception as e:  # noqa: BLE001 - any failure here only moves the compile later
+      self.log(
+        f"warning: the scoring's compile beside the training failed ({e!r}); it compiles now"
+      )
+    self.seconds = time.perf_counter() - start
+
+  def route_envs(self) -> dict | None:
+    self.join()
+    return self._envs
+
+
+def _agent_sets(config) -> tuple[str, ...]:
+  return ("final", "val_best") if config.val_every else ("final",)
+
+
+def _score(source: Path, config, protocol: dict, route_envs: dict | None = None) -> dict:
   """The part's readings: ``eval`` (per-seed held-out results of the final checkpoint, the
   protocol's score), ``val_best`` (its validation-best agents on the same routes) and
   ``train_map`` (both agent sets on 25 routes of the training layouts). ``source``: the run
@@ -109,8 +142,8 @@ def _score(source: Path, config, protocol: dict) -> dict:
 
   The validation-best and training-map readings are extra readings, decided before the parts
   ran: the final checkpoint on the held-out routes stays the scored one."""
-  which = ("final", "val_best") if config.val_every else ("final",)
-  readings = evaluate_run(source, config, protocol, which)
+  which = _agent_sets(config)
+  readings = evaluate_run(source, config, protocol, which, route_envs=route_envs)
   held_out, train_map = readings["held_out"], readings["train_map"]
   out = {"eval": held_out["final"], "train_map": {w: _summaries(train_map[w]) for w in which}}
   if config.val_every:
@@ -151,18 +184,32 @@ def _log_scores(log, part: Part, payload: dict) -> None:
 
 
 def run_part(
-  protocol: dict, part: Part, out: Path, runs_dir: Path, time_limit: float | None = None, log=print
+  protocol: dict,
+  part: Part,
+  out: Path,
+  runs_dir: Path,
+  time_limit: float | None = None,
+  log=print,
+  compile_ahead: bool | None = None,
 ) -> dict:
-  """Trains and scores one part; writes OUT/parts/<part>.json and returns its payload."""
+  """Trains and scores one part; writes OUT/parts/<part>.json and returns its payload.
+  ``compile_ahead``: compile the scoring while the part trains (by default off a CPU, whose
+  cores the training already uses)."""
   config = make_config(protocol, part)
   run_dir = runs_dir / protocol["name"] / part.name
+  if compile_ahead is None:
+    compile_ahead = jax.default_backend() != "cpu"
+  ahead = _CompileScoring(config, protocol, log) if compile_ahead else None
   result, train_s = _train(config, part, run_dir, time_limit, log)
   episodes_per_seed = result["episodes"] / config.num_seeds
   stopped = result["perf"].get("stopped_by")
   complete = stopped is None and episodes_per_seed >= protocol["episodes"] - 1e-9
   start = time.perf_counter()
+  route_envs = None if ahead is None else ahead.route_envs()
+  waited = time.perf_counter() - start
   agents = keep_agents(run_dir, config, out, part)
-  readings = _score(agents, config, protocol)
+  with compile_seconds() as compile_s:
+    readings = _score(agents, config, protocol, route_envs)
   payload = {
     "part": part.name,
     "row": part.row.name,
@@ -182,6 +229,12 @@ def run_part(
       "episodes_per_seed": episodes_per_seed,
       "train_s": train_s,
       "eval_s": time.perf_counter() - start,
+      # The compile stages' seconds inside eval_s, and the scoring's compile beside the
+      # training (its seconds, and how long the scoring waited for it at the end).
+      "eval_compile_s": {k: round(v, 3) for k, v in compile_s.items()},
+      "scoring_compiled_ahead": None
+      if ahead is None
+      else {"seconds": ahead.seconds, "waited_s": waited, "ok": route_envs is not None},
       "perf": result["perf"],
     },
     "config": config.to_dict(),
@@ -250,6 +303,7 @@ def run_table(
   redo_incomplete: bool = False,
   extra: bool = True,
   log=print,
+  compile_ahead: bool | None = None,
 ) -> list[dict]:
   """Runs the pending parts (those named in `only`, or all) in order while time is left, then
   writes the report. Returns the report's rows."""
@@ -269,5 +323,6 @@ def run_table(
       log(f"{left:.0f} s left: stopping before part {part.name}")
       break
     # Keep room for scoring after training.
-    run_part(protocol, part, out, runs_dir, None if left is None else 0.85 * left - 30, log=log)
+    limit = None if left is None else 0.85 * left - 30
+    run_part(protocol, part, out, runs_dir, limit, log=log, compile_ahead=compile_ahead)
   return report(protocol, out, log=log)

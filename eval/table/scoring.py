@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from eval import evaluate
-from eval.agents import rollout_route_sets, seed_slice
+from eval.agents import compile_route_sets, rollout_route_sets, seed_slice
 
 READINGS = ("held_out", "train_map")  # the route sets a part is scored on (see ``reading_env``)
 
@@ -32,13 +32,33 @@ def discounted_returns(reward, alive, discounts) -> dict:
   return {g: (reward * float(g) ** t).sum(1) for g in discounts}
 
 
+def route_envs_of(config, readings=READINGS) -> dict:
+  return {r: reading_env(config, r) for r in readings}
+
+
+def compile_scoring(config, protocol: dict, which: tuple[str, ...] = ("final",)) -> dict:
+  """Builds the readings' route envs and compiles the program that ``evaluate_run`` runs for
+  agents of ``config`` (nothing is run): ``evaluate_run`` with the envs returned then starts
+  from the compiled program. A part does this in a thread while its seeds train."""
+  route_envs = route_envs_of(config)
+  e = protocol["eval"]
+  compile_route_sets(config, route_envs, e["routes"], e["max_steps"], which)
+  return route_envs
+
+
 def evaluate_run(
-  source: Path, config, protocol: dict, which: tuple[str, ...] = ("final",), readings=READINGS
+  source: Path,
+  config,
+  protocol: dict,
+  which: tuple[str, ...] = ("final",),
+  readings=READINGS,
+  route_envs: dict | None = None,
 ) -> dict[str, dict[str, list[dict]]]:
   """Scores every seed of a run's final checkpoint and / or its validation-best agents (the
   sets in ``which``; ``source``: the run folder or its kept-agents file) on the routes of each
-  reading (one compile): ``{reading: {which: per-seed results}}``."""
-  route_envs = {r: reading_env(config, r) for r in readings}
+  reading (one compile): ``{reading: {which: per-seed results}}``. ``route_envs``: the
+  readings' envs if built already ({reading: env}, e.g. by ``compile_scoring``)."""
+  route_envs = route_envs or route_envs_of(config, readings)
   e = protocol["eval"]
   per_reading = rollout_route_sets(source, config, route_envs, e["routes"], e["max_steps"], which)
   return {
