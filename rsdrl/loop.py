@@ -19,14 +19,17 @@ import os
 import signal
 import time
 from collections.abc import Callable
+from contextlib import nullcontext
 from pathlib import Path
 
 import jax
 import numpy as np
 
+from rsdrl import ahead as ahead_lib
 from rsdrl import checkpoint, presets, run_folder
 from rsdrl import val_best as val_best_lib
 from rsdrl.checkpoint import RunError
+from rsdrl.compile_events import compile_seconds
 from rsdrl.config import Config
 from rsdrl.logs import Throughput, check_finite, eval_record, open_logs, train_record
 from rsdrl.preflight import (
@@ -52,13 +55,17 @@ def run(
   val_env=None,
   resume_hint: str = "; resume with --resume",
   on_record: Callable | None = None,
+  compile_ahead: bool | None = None,
 ) -> dict:
   """Trains ``config`` on ``env`` (training-wrapped) into ``run_dir``; returns the final metrics.
   The periodic ``eval/*`` metrics come from ``eval_env`` (default: ``env``); with ``val_every``
   the ``val/*`` validations from ``val_env`` (the validation layouts), which choose each seed's
   validation-best agent (``RUN/val_best/``, beside each checkpoint). ``resume_hint`` ends the
   line logged when a SIGINT / SIGTERM stops the run (``perf["stopped_by"]`` names it).
-  ``on_record(env_steps, record)`` is called with each record written to ``metrics.jsonl``."""
+  ``on_record(env_steps, record)`` is called with each record written to ``metrics.jsonl``.
+  ``compile_ahead``: compile the evaluation and validation programs in a thread while the first
+  chunk compiles (``rsdrl.ahead``; by default off a CPU); ``perf["compiled_ahead"]`` says how
+  long they took and what the first evaluation still compiled."""
   run_dir = Path(run_dir)
   if not config.resolved:
     config = presets.resolve(config)
@@ -80,7 +87,11 @@ def run(
     }
   if training.primary:  # after the resume checks: a refused resume leaves the folder as it was
     (run_dir / "config.json").write_text(json.dumps(config.to_dict(), indent=2))
+  if ahead_lib.by_default() if compile_ahead is None else compile_ahead:
+    jobs = ahead_lib.trainer_jobs(trainer, training.state, config)
+    training.ahead = ahead_lib.CompileAhead(jobs, log) if jobs else None
   perf = training.epochs(start_epoch, meta, resume).perf(trainer, training.stopped_by)
+  perf["compiled_ahead"] = training.ahead_report or training.wait_ahead()
   if training.primary:
     (run_dir / "perf.json").write_text(json.dumps(perf, indent=2))
   return {
@@ -153,6 +164,14 @@ class _Run:
     self.episodes = None  # the seeds' episodes at the last epoch's end, counted as epochs start
     self.record: dict = {}
     self.stopped_by = None
+    self.ahead, self.ahead_report = None, None  # programs compiled ahead (``rsdrl.ahead``)
+
+  def wait_ahead(self) -> dict | None:
+    """Waits for the programs compiled ahead: {"seconds": {program: seconds}}, None without."""
+    if self.ahead is None:
+      return None
+    report, self.ahead = {"seconds": self.ahead.wait()}, None
+    return report
 
   def save(self, epoch: int, extra=None) -> int:
     """A checkpoint of the state, and the validation-best agents beside it; returns its step."""
@@ -309,13 +328,23 @@ class _Run:
   def _evaluate(self, epoch_i: int, last: bool, env_steps: int) -> None:
     """The held-out evaluation and the validation due after this epoch, into ``self.record``."""
     config, record = self.config, self.record
-    if config.eval_every and (epoch_i + 1) % config.eval_every == 0:
-      self.eval_key, k = jax.random.split(self.eval_key)
-      record.update(eval_record(jax.device_get(self.trainer.evaluate(self.state, k))))
-    if self.val_best is not None and ((epoch_i + 1) % config.val_every == 0 or last):
-      validated = jax.device_get(self.trainer.validate(self.state))
-      self.val_best.update(validated, self.state.seeds.agent, env_steps)
-      record.update(eval_record(validated, "val"))
+    due_eval = bool(config.eval_every) and (epoch_i + 1) % config.eval_every == 0
+    due_val = self.val_best is not None and ((epoch_i + 1) % config.val_every == 0 or last)
+    # The first evaluation or validation waits for the programs compiled ahead and records what
+    # it still compiled itself (nothing, when those programs were the ones it runs).
+    first = self.ahead is not None and (due_eval or due_val)
+    report = self.wait_ahead() if first else None
+    with compile_seconds() if first else nullcontext({}) as compiled:
+      if due_eval:
+        self.eval_key, k = jax.random.split(self.eval_key)
+        record.update(eval_record(jax.device_get(self.trainer.evaluate(self.state, k))))
+      if due_val:
+        validated = jax.device_get(self.trainer.validate(self.state))
+        self.val_best.update(validated, self.state.seeds.agent, env_steps)
+        record.update(eval_record(validated, "val"))
+    if first:
+      report["first_call_compile_s"] = {k: round(v, 3) for k, v in compiled.items()}
+      self.ahead_report = report
 
   def _write(self, epoch_i: int, env_steps: int) -> None:
     """The epoch's record to TensorBoard, ``metrics.jsonl`` and ``on_record`` where due; the

@@ -11,7 +11,7 @@ import pytest
 
 from eval.bench import __main__ as bench
 from eval.bench import common, learner, time_to_agent, vs_brax
-from eval.compile_events import _union_seconds, compile_seconds
+from rsdrl.compile_events import _union_seconds, compile_seconds
 
 
 def test_bench_tiny_writes_the_schema(tmp_path):

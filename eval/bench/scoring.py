@@ -26,7 +26,7 @@ import numpy as np
 from eval import provenance
 from eval.agents import rollout_route_sets
 from eval.bench.common import machine_info
-from eval.compile_events import compile_seconds
+from rsdrl.compile_events import compile_seconds
 from eval.table.scoring import route_envs_of
 from rsdrl import agent_file
 

@@ -7,7 +7,6 @@ from __future__ import annotations
 import os
 import shutil
 import signal
-import threading
 import time
 from pathlib import Path
 
@@ -15,12 +14,13 @@ import jax
 
 import envs  # first: its quiet mjx import (envs/brax_compat.py)
 from eval import evaluate, provenance
-from eval.compile_events import compile_seconds
+from rsdrl.compile_events import compile_seconds
 from eval.curves import read_metrics
 from eval.table.protocol import Part, check_not_stale, load_parts, make_config, parts
 from eval.table.report import report
 from eval.table.scoring import compile_scoring, evaluate_run
 from rsdrl import agent_file
+from rsdrl.ahead import CompileAhead, by_default
 from rsdrl.val_best import read_val_best
 from rsdrl.loop import run
 
@@ -75,7 +75,9 @@ def curve_rows(metrics_path: Path, num_seeds: int) -> list[dict]:
   return out
 
 
-def _train(config, part: Part, run_dir: Path, time_limit: float | None, log) -> tuple[dict, float]:
+def _train(
+  config, part: Part, run_dir: Path, time_limit: float | None, log, compile_ahead: bool
+) -> tuple[dict, float]:
   """The part's training run from scratch: (the loop's result, seconds). Raises Interrupted
   when a user's signal (not the time limit) stopped it."""
   env_keys = {**dict(config.env_overrides), "obs": config.obs}
@@ -89,7 +91,16 @@ def _train(config, part: Part, run_dir: Path, time_limit: float | None, log) -> 
   # A part is never resumed (an unfinished attempt restarts), so the loop's stop line gets no
   # "--resume" hint; the lines below say what happens to the part.
   with _TimeLimit(time_limit) as limit:
-    result = run(config, env, run_dir, log=log, eval_env=eval_env, val_env=val_env, resume_hint="")
+    result = run(
+      config,
+      env,
+      run_dir,
+      log=log,
+      eval_env=eval_env,
+      val_env=val_env,
+      resume_hint="",
+      compile_ahead=compile_ahead,
+    )
   train_s = time.perf_counter() - start
   stopped = result["perf"].get("stopped_by")
   if stopped is not None and not limit.fired:
@@ -101,33 +112,6 @@ def _train(config, part: Part, run_dir: Path, time_limit: float | None, log) -> 
     )
     raise Interrupted(stopped)
   return result, train_s
-
-
-class _CompileScoring(threading.Thread):
-  """Compiles a part's scoring program (``compile_scoring``) in a thread while the part trains,
-  so that the host's tracing and compile run beside the device's training rather than after
-  it. ``route_envs()`` waits for it and returns the readings' envs, or None if it failed (the
-  scoring then compiles on its own)."""
-
-  def __init__(self, config, protocol: dict, log):
-    super().__init__(name="compile-scoring", daemon=True)
-    self.args, self.log = (config, protocol, _agent_sets(config)), log
-    self.seconds, self._envs = None, None
-    self.start()
-
-  def run(self):
-    start = time.perf_counter()
-    try:
-      self._envs = compile_scoring(*self.args)
-    except Exception as e:  # noqa: BLE001 - any failure here only moves the compile later
-      self.log(
-        f"warning: the scoring's compile beside the training failed ({e!r}); it compiles now"
-      )
-    self.seconds = time.perf_counter() - start
-
-  def route_envs(self) -> dict | None:
-    self.join()
-    return self._envs
 
 
 def _agent_sets(config) -> tuple[str, ...]:
@@ -193,19 +177,20 @@ def run_part(
   compile_ahead: bool | None = None,
 ) -> dict:
   """Trains and scores one part; writes OUT/parts/<part>.json and returns its payload.
-  ``compile_ahead``: compile the scoring while the part trains (by default off a CPU, whose
-  cores the training already uses)."""
+  ``compile_ahead``: compile the scoring (and the training's evaluations) in threads while the
+  part trains (``rsdrl.ahead``; by default off a CPU, whose cores the training already uses)."""
   config = make_config(protocol, part)
   run_dir = runs_dir / protocol["name"] / part.name
-  if compile_ahead is None:
-    compile_ahead = jax.default_backend() != "cpu"
-  ahead = _CompileScoring(config, protocol, log) if compile_ahead else None
-  result, train_s = _train(config, part, run_dir, time_limit, log)
+  compile_ahead = by_default() if compile_ahead is None else compile_ahead
+  scoring = lambda: compile_scoring(config, protocol, _agent_sets(config))  # noqa: E731
+  ahead = CompileAhead({"scoring": scoring}, log) if compile_ahead else None
+  result, train_s = _train(config, part, run_dir, time_limit, log, compile_ahead)
   episodes_per_seed = result["episodes"] / config.num_seeds
   stopped = result["perf"].get("stopped_by")
   complete = stopped is None and episodes_per_seed >= protocol["episodes"] - 1e-9
   start = time.perf_counter()
-  route_envs = None if ahead is None else ahead.route_envs()
+  compiled = None if ahead is None else ahead.wait()
+  route_envs = None if ahead is None else ahead.results.get("scoring")
   waited = time.perf_counter() - start
   agents = keep_agents(run_dir, config, out, part)
   with compile_seconds() as compile_s:
@@ -234,7 +219,7 @@ def run_part(
       "eval_compile_s": {k: round(v, 3) for k, v in compile_s.items()},
       "scoring_compiled_ahead": None
       if ahead is None
-      else {"seconds": ahead.seconds, "waited_s": waited, "ok": route_envs is not None},
+      else {"seconds": compiled["scoring"], "waited_s": waited, "ok": route_envs is not None},
       "perf": result["perf"],
     },
     "config": config.to_dict(),

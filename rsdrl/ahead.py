@@ -1,0 +1,78 @@
+"""Programs compiled ahead, in a thread: while the device trains (or the first chunk compiles),
+the host's other cores trace and compile the programs the run needs later (its evaluations,
+validations, a part's scoring), so that the training does not wait for them. jit keeps what
+``lower(...).compile()`` built, so the later call with arguments of the same shapes, dtypes and
+shardings runs it at once."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+
+import jax
+
+
+def by_default() -> bool:
+  """Off a CPU: there the training already keeps the cores busy."""
+  return jax.default_backend() != "cpu"
+
+
+def abstract(tree):
+  """The shapes, dtypes, weak types and shardings of ``tree``'s arrays (what a compile reads),
+  so that a thread lowers with them while the caller goes on (and may donate the arrays)."""
+
+  def one(x):
+    weak = getattr(getattr(x, "aval", None), "weak_type", False)
+    sharding = getattr(x, "sharding", None) if isinstance(x, jax.Array) else None
+    return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding, weak_type=weak)
+
+  return jax.tree.map(one, tree)
+
+
+class CompileAhead(threading.Thread):
+  """Runs ``jobs`` ({name: callable}) one after the other in a daemon thread, started at once.
+  ``wait()`` joins it and returns {name: seconds}, or None for a job that failed (logged as a
+  warning: the program then compiles when first called, as without this). ``results`` holds
+  each job's return value."""
+
+  def __init__(self, jobs: dict[str, Callable], log: Callable = print):
+    super().__init__(name="compile-ahead", daemon=True)
+    self.jobs, self.log = dict(jobs), log
+    self.seconds: dict[str, float | None] = {}
+    self.results: dict = {}
+    self.start()
+
+  def run(self):
+    for name, job in self.jobs.items():
+      start = time.perf_counter()
+      try:
+        self.results[name] = job()
+        self.seconds[name] = round(time.perf_counter() - start, 3)
+      except Exception as e:  # noqa: BLE001 - a failure here only moves the compile later
+        self.seconds[name] = None
+        self.log(f"warning: compiling {name} ahead failed ({e!r}); it compiles when first run")
+
+  def wait(self) -> dict[str, float | None]:
+    self.join()
+    return dict(self.seconds)
+
+
+def trainer_jobs(trainer, state, config) -> dict[str, Callable]:
+  """The programs of ``trainer`` (``rsdrl.trainer.make_train``) that ``config``'s run calls
+  after its chunks, its evaluation (``eval_every``) and validation (``val_every``), for
+  ``state``, as ``CompileAhead`` jobs."""
+  s, key = abstract(state), jax.eval_shape(jax.random.PRNGKey, 0)  # an evaluation key
+  jobs = {}
+  if config.eval_every:
+    jobs["evaluate"] = lambda: _compile(trainer.evaluate, s, key)
+  if config.val_every and trainer.validate is not None:
+    jobs["validate"] = lambda: _compile(trainer.validate, s)
+  return jobs
+
+
+def _compile(jitted, *args) -> None:
+  jitted.lower(*args).compile()
+
+
+__all__ = ["CompileAhead", "abstract", "by_default", "trainer_jobs"]
