@@ -31,17 +31,23 @@ def abstract(tree):
 
 
 class CompileAhead(threading.Thread):
-  """Runs ``jobs`` ({name: callable}) one after the other in a daemon thread, started at once.
-  ``wait()`` joins it and returns {name: seconds}, or None for a job that failed (logged as a
-  warning: the program then compiles when first called, as without this). ``results`` holds
-  each job's return value."""
+  """Runs ``jobs`` ({name: callable}) one after the other, in order, in a daemon thread
+  (``start_once()``; the loop starts it once its first chunk has run, so that the thread's
+  tracing does not hold the Python lock the first chunk's trace needs). ``wait(*names)`` waits
+  for those jobs (all by default) and returns {name: seconds}, None for a job that failed
+  (logged as a warning: its program then compiles when first called, as without this).
+  ``results`` holds each job's return value."""
 
   def __init__(self, jobs: dict[str, Callable], log: Callable = print):
     super().__init__(name="compile-ahead", daemon=True)
     self.jobs, self.log = dict(jobs), log
     self.seconds: dict[str, float | None] = {}
     self.results: dict = {}
-    self.start()
+    self._done = {name: threading.Event() for name in self.jobs}
+
+  def start_once(self) -> None:
+    if self.ident is None:
+      self.start()
 
   def run(self):
     for name, job in self.jobs.items():
@@ -52,10 +58,13 @@ class CompileAhead(threading.Thread):
       except Exception as e:  # noqa: BLE001 - a failure here only moves the compile later
         self.seconds[name] = None
         self.log(f"warning: compiling {name} ahead failed ({e!r}); it compiles when first run")
+      self._done[name].set()
 
-  def wait(self) -> dict[str, float | None]:
-    self.join()
-    return dict(self.seconds)
+  def wait(self, *names: str) -> dict[str, float | None]:
+    self.start_once()
+    for name in names or self.jobs:
+      self._done[name].wait()
+    return {n: self.seconds[n] for n in names or self.jobs}
 
 
 def trainer_jobs(trainer, state, config) -> dict[str, Callable]:

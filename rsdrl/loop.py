@@ -56,6 +56,7 @@ def run(
   resume_hint: str = "; resume with --resume",
   on_record: Callable | None = None,
   compile_ahead: bool | None = None,
+  ahead_jobs: dict | None = None,
 ) -> dict:
   """Trains ``config`` on ``env`` (training-wrapped) into ``run_dir``; returns the final metrics.
   The periodic ``eval/*`` metrics come from ``eval_env`` (default: ``env``); with ``val_every``
@@ -63,9 +64,11 @@ def run(
   validation-best agent (``RUN/val_best/``, beside each checkpoint). ``resume_hint`` ends the
   line logged when a SIGINT / SIGTERM stops the run (``perf["stopped_by"]`` names it).
   ``on_record(env_steps, record)`` is called with each record written to ``metrics.jsonl``.
-  ``compile_ahead``: compile the evaluation and validation programs in a thread while the first
-  chunk compiles (``rsdrl.ahead``; by default off a CPU); ``perf["compiled_ahead"]`` says how
-  long they took and what the first evaluation still compiled."""
+  ``compile_ahead``: compile the evaluation and validation programs, then ``ahead_jobs``
+  ({name: callable}), in a thread while the chunks after the first run (``rsdrl.ahead``; by
+  default off a CPU); ``perf["compiled_ahead"]`` says how long they took, how long the first
+  evaluation waited for them and what it still compiled; the result's ``"ahead"`` is the
+  thread (``wait(name)``, ``results``), None without."""
   run_dir = Path(run_dir)
   if not config.resolved:
     config = presets.resolve(config)
@@ -88,10 +91,10 @@ def run(
   if training.primary:  # after the resume checks: a refused resume leaves the folder as it was
     (run_dir / "config.json").write_text(json.dumps(config.to_dict(), indent=2))
   if ahead_lib.by_default() if compile_ahead is None else compile_ahead:
-    jobs = ahead_lib.trainer_jobs(trainer, training.state, config)
-    training.ahead = ahead_lib.CompileAhead(jobs, log) if jobs else None
+    jobs = {**ahead_lib.trainer_jobs(trainer, training.state, config), **(ahead_jobs or {})}
+    training.ahead = ahead_lib.CompileAhead(jobs, log)
   perf = training.epochs(start_epoch, meta, resume).perf(trainer, training.stopped_by)
-  perf["compiled_ahead"] = training.ahead_report or training.wait_ahead()
+  perf["compiled_ahead"] = training.ahead_report
   if training.primary:
     (run_dir / "perf.json").write_text(json.dumps(perf, indent=2))
   return {
@@ -99,6 +102,7 @@ def run(
     "episodes": training.episodes,
     "perf": perf,
     "metrics": training.record,
+    "ahead": training.ahead,
   }
 
 
@@ -165,13 +169,6 @@ class _Run:
     self.record: dict = {}
     self.stopped_by = None
     self.ahead, self.ahead_report = None, None  # programs compiled ahead (``rsdrl.ahead``)
-
-  def wait_ahead(self) -> dict | None:
-    """Waits for the programs compiled ahead: {"seconds": {program: seconds}}, None without."""
-    if self.ahead is None:
-      return None
-    report, self.ahead = {"seconds": self.ahead.wait()}, None
-    return report
 
   def save(self, epoch: int, extra=None) -> int:
     """A checkpoint of the state, and the validation-best agents beside it; returns its step."""
@@ -294,6 +291,8 @@ class _Run:
       grad = int(sums["learned"]) * sizes.updates_per_step * sizes.num_seeds
       self.throughput.add(seconds, chunk_env, grad)
       chunks.append(sums)
+      if self.ahead is not None:
+        self.ahead.start_once()  # after the first chunk's trace and compile
 
   def _train_record(self, chunks: list, dt: float, resumed_chunks: int, env_steps: int):
     """The finite checks, then the whole epoch's training record (``self.record``); returns each
@@ -330,10 +329,14 @@ class _Run:
     config, record = self.config, self.record
     due_eval = bool(config.eval_every) and (epoch_i + 1) % config.eval_every == 0
     due_val = self.val_best is not None and ((epoch_i + 1) % config.val_every == 0 or last)
-    # The first evaluation or validation waits for the programs compiled ahead and records what
-    # it still compiled itself (nothing, when those programs were the ones it runs).
-    first = self.ahead is not None and (due_eval or due_val)
-    report = self.wait_ahead() if first else None
+    # The first evaluation or validation waits for its programs compiled ahead and records how
+    # long, and what it still compiled itself (nothing, when those were the programs it runs).
+    first = self.ahead is not None and self.ahead_report is None and (due_eval or due_val)
+    if first:
+      t0 = time.perf_counter()
+      due = [n for n, d in (("evaluate", due_eval), ("validate", due_val)) if d]
+      report = {"seconds": self.ahead.wait(*(n for n in due if n in self.ahead.jobs))}
+      report["waited_s"] = round(time.perf_counter() - t0, 3)
     with compile_seconds() if first else nullcontext({}) as compiled:
       if due_eval:
         self.eval_key, k = jax.random.split(self.eval_key)

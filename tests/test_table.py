@@ -188,9 +188,11 @@ def test_small_table_end_to_end(tmp_path):
   trained = part["trained"]
   assert trained["scoring_compiled_ahead"]["ok"] and trained["scoring_compiled_ahead"]["seconds"]
   assert sum(trained["eval_compile_s"].values()) < 2.0, trained["eval_compile_s"]
-  # So was the training's validation program, which its first validation ran without a compile.
+  # So was the training's validation program (once the first chunk had run), which its first
+  # validation waited for and then ran without a compile.
   ahead = trained["perf"]["compiled_ahead"]
   assert set(ahead["seconds"]) == {"validate"} and ahead["seconds"]["validate"] > 0
+  assert ahead["waited_s"] >= 0
   assert sum(ahead["first_call_compile_s"].values()) < 1.0, ahead
   # The validations during training (the held-out curve runs the same code, with another env
   # and a key per evaluation; off here, to save its compile): the mean over the seeds, and each

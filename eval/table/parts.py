@@ -20,7 +20,7 @@ from eval.table.protocol import Part, check_not_stale, load_parts, make_config, 
 from eval.table.report import report
 from eval.table.scoring import compile_scoring, evaluate_run
 from rsdrl import agent_file
-from rsdrl.ahead import CompileAhead, by_default
+from rsdrl.ahead import by_default
 from rsdrl.val_best import read_val_best
 from rsdrl.loop import run
 
@@ -76,7 +76,7 @@ def curve_rows(metrics_path: Path, num_seeds: int) -> list[dict]:
 
 
 def _train(
-  config, part: Part, run_dir: Path, time_limit: float | None, log, compile_ahead: bool
+  config, part: Part, run_dir: Path, time_limit: float | None, log, compile_ahead: bool, jobs
 ) -> tuple[dict, float]:
   """The part's training run from scratch: (the loop's result, seconds). Raises Interrupted
   when a user's signal (not the time limit) stopped it."""
@@ -100,6 +100,7 @@ def _train(
       val_env=val_env,
       resume_hint="",
       compile_ahead=compile_ahead,
+      ahead_jobs=jobs,
     )
   train_s = time.perf_counter() - start
   stopped = result["perf"].get("stopped_by")
@@ -177,19 +178,19 @@ def run_part(
   compile_ahead: bool | None = None,
 ) -> dict:
   """Trains and scores one part; writes OUT/parts/<part>.json and returns its payload.
-  ``compile_ahead``: compile the scoring (and the training's evaluations) in threads while the
+  ``compile_ahead``: compile the scoring (after the training's evaluations) in a thread while the
   part trains (``rsdrl.ahead``; by default off a CPU, whose cores the training already uses)."""
   config = make_config(protocol, part)
   run_dir = runs_dir / protocol["name"] / part.name
   compile_ahead = by_default() if compile_ahead is None else compile_ahead
-  scoring = lambda: compile_scoring(config, protocol, _agent_sets(config))  # noqa: E731
-  ahead = CompileAhead({"scoring": scoring}, log) if compile_ahead else None
-  result, train_s = _train(config, part, run_dir, time_limit, log, compile_ahead)
+  jobs = {"scoring": lambda: compile_scoring(config, protocol, _agent_sets(config))}
+  result, train_s = _train(config, part, run_dir, time_limit, log, compile_ahead, jobs)
+  ahead = result.get("ahead")
   episodes_per_seed = result["episodes"] / config.num_seeds
   stopped = result["perf"].get("stopped_by")
   complete = stopped is None and episodes_per_seed >= protocol["episodes"] - 1e-9
   start = time.perf_counter()
-  compiled = None if ahead is None else ahead.wait()
+  compiled = None if ahead is None else ahead.wait("scoring")
   route_envs = None if ahead is None else ahead.results.get("scoring")
   waited = time.perf_counter() - start
   agents = keep_agents(run_dir, config, out, part)
