@@ -19,12 +19,15 @@ def by_default() -> bool:
 
 
 def abstract(tree):
-  """The shapes, dtypes, weak types and shardings of ``tree``'s arrays (what a compile reads),
-  so that a thread lowers with them while the caller goes on (and may donate the arrays)."""
+  """The shapes, dtypes, weak types and, of committed arrays, shardings of ``tree``'s arrays
+  (what a compile reads, and the program's cache key: an uncommitted array's default placement
+  keys another program than the same sharding given), so that a thread lowers with them while
+  the caller goes on (and may donate the arrays)."""
 
   def one(x):
     weak = getattr(getattr(x, "aval", None), "weak_type", False)
-    sharding = getattr(x, "sharding", None) if isinstance(x, jax.Array) else None
+    committed = isinstance(x, jax.Array) and x.committed
+    sharding = x.sharding if committed else None
     return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding, weak_type=weak)
 
   return jax.tree.map(one, tree)
