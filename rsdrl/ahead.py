@@ -6,6 +6,7 @@ shardings runs it at once."""
 
 from __future__ import annotations
 
+import queue
 import threading
 import time
 from collections.abc import Callable
@@ -33,30 +34,41 @@ def abstract(tree):
   return jax.tree.map(one, tree)
 
 
-class CompileAhead(threading.Thread):
-  """Runs ``jobs`` ({name: callable}) one after the other, in order, in a daemon thread
-  (``start_once()``; the loop starts it once its first chunk has run, so that the thread's
-  tracing does not hold the Python lock the first chunk's trace needs). ``wait(*names)`` waits
-  for those jobs (all by default) and returns {name: seconds}, None for a job that failed
-  (logged as a warning: its program then compiles when first called, as without this).
-  ``results`` holds each job's return value."""
+class CompileAhead:
+  """Runs ``jobs`` ({name: callable}), taken in order by ``workers`` daemon threads, once
+  ``start_once()`` is called (the loop calls it once its first chunk has run, so that their
+  tracing does not hold the Python lock the first chunk's trace needs; XLA's compile releases
+  it, so two workers compile side by side). ``wait(*names)`` waits for those jobs (all by
+  default) and returns {name: seconds}, None for a job that failed (logged as a warning: its
+  program then compiles when first called, as without this). ``results`` holds each job's
+  return value; ``started`` whether the workers have started."""
 
-  def __init__(self, jobs: dict[str, Callable], log: Callable = print):
-    super().__init__(name="compile-ahead", daemon=True)
-    self.jobs, self.log = dict(jobs), log
+  def __init__(self, jobs: dict[str, Callable], log: Callable = print, workers: int = 1):
+    self.jobs, self.log, self.workers = dict(jobs), log, workers
     self.seconds: dict[str, float | None] = {}
     self.results: dict = {}
+    self.started = False
     self._done = {name: threading.Event() for name in self.jobs}
+    self._queue: queue.SimpleQueue = queue.SimpleQueue()
 
   def start_once(self) -> None:
-    if self.ident is None:
-      self.start()
+    if self.started:
+      return
+    self.started = True
+    for name in self.jobs:
+      self._queue.put(name)
+    for _ in range(min(self.workers, len(self.jobs))):
+      threading.Thread(target=self._work, name="compile-ahead", daemon=True).start()
 
-  def run(self):
-    for name, job in self.jobs.items():
+  def _work(self) -> None:
+    while True:
+      try:
+        name = self._queue.get_nowait()
+      except queue.Empty:
+        return
       start = time.perf_counter()
       try:
-        self.results[name] = job()
+        self.results[name] = self.jobs[name]()
         self.seconds[name] = round(time.perf_counter() - start, 3)
       except Exception as e:  # noqa: BLE001 - a failure here only moves the compile later
         self.seconds[name] = None

@@ -65,7 +65,7 @@ def run(
   line logged when a SIGINT / SIGTERM stops the run (``perf["stopped_by"]`` names it).
   ``on_record(env_steps, record)`` is called with each record written to ``metrics.jsonl``.
   ``compile_ahead``: compile the evaluation and validation programs, then ``ahead_jobs``
-  ({name: callable}), in a thread while the chunks after the first run (``rsdrl.ahead``; by
+  ({name: callable}), in threads while the chunks after the first run (``rsdrl.ahead``; by
   default off a CPU); ``perf["compiled_ahead"]`` says how long they took, how long the first
   evaluation waited for them and what it still compiled; the result's ``"ahead"`` is the
   thread (``wait(name)``, ``results``), None without."""
@@ -92,7 +92,9 @@ def run(
     (run_dir / "config.json").write_text(json.dumps(config.to_dict(), indent=2))
   if ahead_lib.by_default() if compile_ahead is None else compile_ahead:
     jobs = {**ahead_lib.trainer_jobs(trainer, training.state, config), **(ahead_jobs or {})}
-    training.ahead = ahead_lib.CompileAhead(jobs, log)
+    # Two workers: the evaluation and validation programs compile side by side, the first
+    # evaluation waiting for both; the later jobs follow as a worker frees.
+    training.ahead = ahead_lib.CompileAhead(jobs, log, workers=2)
   perf = training.epochs(start_epoch, meta, resume).perf(trainer, training.stopped_by)
   perf["compiled_ahead"] = training.ahead_report
   if training.primary:

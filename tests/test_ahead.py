@@ -26,11 +26,11 @@ def test_a_program_compiled_ahead_runs_without_a_compile_and_a_failed_job_is_onl
     "broken": fails,
     "f": lambda: f.lower(spec, key_spec).compile() and 7,
   }
-  thread = ahead.CompileAhead(jobs, logs.append)
-  assert thread.ident is None  # started by the first chunk (or a wait), not when built
-  thread.start_once()
-  seconds = thread.wait()
-  assert seconds["broken"] is None and seconds["f"] > 0 and thread.results["f"] == 7
+  compiling = ahead.CompileAhead(jobs, logs.append, workers=2)
+  assert not compiling.started  # started by the first chunk (or a wait), not when built
+  compiling.start_once()
+  seconds = compiling.wait()
+  assert seconds["broken"] is None and seconds["f"] > 0 and compiling.results["f"] == 7
   assert len(logs) == 1 and "warning: compiling broken ahead failed" in logs[0]
   with compile_seconds() as compiled:
     out = f(x, key)

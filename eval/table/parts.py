@@ -186,7 +186,7 @@ def run_part(
   jobs = {"scoring": lambda: compile_scoring(config, protocol, _agent_sets(config))}
   result, train_s = _train(config, part, run_dir, time_limit, log, compile_ahead, jobs)
   ahead = result.get("ahead")
-  if ahead is not None and ahead.ident is None:  # stopped before its first chunk had run
+  if ahead is not None and not ahead.started:  # stopped before its first chunk had run
     ahead = None
   episodes_per_seed = result["episodes"] / config.num_seeds
   stopped = result["perf"].get("stopped_by")
