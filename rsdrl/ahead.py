@@ -81,6 +81,13 @@ class CompileAhead:
       self._done[name].wait()
     return {n: self.seconds[n] for n in names or self.jobs}
 
+  def wait_timed(self, *names: str) -> dict:
+    """Waits for those of ``names`` that are jobs (none: returns at once): {"seconds": {job:
+    seconds}, "waited_s": how long this waited}."""
+    start, names = time.perf_counter(), [n for n in names if n in self.jobs]
+    seconds = self.wait(*names) if names else {}
+    return {"seconds": seconds, "waited_s": round(time.perf_counter() - start, 3)}
+
 
 def trainer_jobs(trainer, state, config) -> dict[str, Callable]:
   """The programs of ``trainer`` (``rsdrl.trainer.make_train``) that ``config``'s run calls

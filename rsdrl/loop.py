@@ -67,8 +67,8 @@ def run(
   ``compile_ahead``: compile the evaluation and validation programs, then ``ahead_jobs``
   ({name: callable}), in threads while the chunks after the first run (``rsdrl.ahead``; by
   default off a CPU); ``perf["compiled_ahead"]`` says how long they took, how long the first
-  evaluation waited for them and what it still compiled; the result's ``"ahead"`` is the
-  thread (``wait(name)``, ``results``), None without."""
+  evaluation waited for them and what it still compiled; the result's ``"ahead"`` is the jobs'
+  ``CompileAhead`` (``wait(name)``, ``results``), None without."""
   run_dir = Path(run_dir)
   if not config.resolved:
     config = presets.resolve(config)
@@ -331,14 +331,12 @@ class _Run:
     config, record = self.config, self.record
     due_eval = bool(config.eval_every) and (epoch_i + 1) % config.eval_every == 0
     due_val = self.val_best is not None and ((epoch_i + 1) % config.val_every == 0 or last)
-    # The first evaluation or validation waits for its programs compiled ahead and records how
-    # long, and what it still compiled itself (nothing, when those were the programs it runs).
-    first = self.ahead is not None and self.ahead_report is None and (due_eval or due_val)
-    if first:
-      t0 = time.perf_counter()
-      due = [n for n, d in (("evaluate", due_eval), ("validate", due_val)) if d]
-      report = {"seconds": self.ahead.wait(*(n for n in due if n in self.ahead.jobs))}
-      report["waited_s"] = round(time.perf_counter() - t0, 3)
+    # An evaluation or validation waits for its programs compiled ahead (at once after the
+    # first); the first records how long, and what it still compiled itself (nothing, when
+    # those were the programs it runs).
+    due = [n for n, d in (("evaluate", due_eval), ("validate", due_val)) if d]
+    report = None if self.ahead is None else self.ahead.wait_timed(*due)
+    first = report is not None and self.ahead_report is None and (due_eval or due_val)
     with compile_seconds() if first else nullcontext({}) as compiled:
       if due_eval:
         self.eval_key, k = jax.random.split(self.eval_key)

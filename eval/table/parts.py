@@ -14,13 +14,13 @@ import jax
 
 import envs  # first: its quiet mjx import (envs/brax_compat.py)
 from eval import evaluate, provenance
-from rsdrl.compile_events import compile_seconds
 from eval.curves import read_metrics
 from eval.table.protocol import Part, check_not_stale, load_parts, make_config, parts
 from eval.table.report import report
 from eval.table.scoring import compile_scoring, evaluate_run
 from rsdrl import agent_file
 from rsdrl.ahead import by_default
+from rsdrl.compile_events import compile_seconds
 from rsdrl.val_best import read_val_best
 from rsdrl.loop import run
 
@@ -222,7 +222,11 @@ def run_part(
       "eval_compile_s": {k: round(v, 3) for k, v in compile_s.items()},
       "scoring_compiled_ahead": None
       if ahead is None
-      else {"seconds": compiled["scoring"], "waited_s": waited, "ok": route_envs is not None},
+      else {
+        "seconds": compiled["scoring"],
+        "waited_s": round(waited, 3),
+        "ok": route_envs is not None,
+      },
       "perf": result["perf"],
     },
     "config": config.to_dict(),
