@@ -1,8 +1,7 @@
-"""Programs compiled ahead, in a thread: while the device trains (or the first chunk compiles),
-the host's other cores trace and compile the programs the run needs later (its evaluations,
-validations, a part's scoring), so that the training does not wait for them. jit keeps what
-``lower(...).compile()`` built, so the later call with arguments of the same shapes, dtypes and
-shardings runs it at once."""
+"""Programs compiled ahead, in threads: while the device trains, the host's other cores trace
+and compile the programs the run needs later (its evaluations, validations, a part's scoring),
+so that the training does not wait for them. jit keeps what ``lower(...).compile()`` built, so
+the later call with arguments of the same shapes, dtypes and shardings runs it at once."""
 
 from __future__ import annotations
 
