@@ -44,7 +44,7 @@ def rollout_route_sets(
   ``until_done``: `eval.evaluate.make_rollout`'s. ``program_env``: the env whose rollout is
   compiled (default: the first of ``route_envs``); an env of the same config but its layouts
   drives the same program, e.g. the held-out one the scoring compiled."""
-  which = _agent_sets(which)
+  which = _as_sets(which)
   first = next(iter(route_envs.values())) if program_env is None else program_env
   loaded = {w: [load_seed(source, first, i, w) for i in range(config.num_seeds)] for w in which}
   program, one_batch = _setup(first, loaded, config, routes, max_steps, until_done, one_batch)
@@ -67,7 +67,7 @@ def compile_route_sets(
   ``route_envs`` (with its defaults) from agents of zeros, without running it: a later scoring
   of kept agents of the same shapes in this process starts from the compiled program (e.g.
   compiled in a thread while the agents train)."""
-  which = _agent_sets(which)
+  which = _as_sets(which)
   first = next(iter(route_envs.values()))
   loaded = {w: [(*agent_file.zero_state(config, first), config)] * config.num_seeds for w in which}
   program, one_batch = _setup(first, loaded, config, routes, max_steps, until_done, None)
@@ -77,7 +77,7 @@ def compile_route_sets(
   program["run"].lower(next(iter(data.values())), agents).compile()
 
 
-def _agent_sets(which) -> tuple[str, ...]:
+def _as_sets(which) -> tuple[str, ...]:
   which = (which,) if isinstance(which, str) else tuple(which)
   if not which:
     raise ValueError('rollout_route_sets needs at least one agent set ("final", "val_best")')

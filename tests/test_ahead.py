@@ -21,16 +21,20 @@ def test_a_program_compiled_ahead_runs_without_a_compile_and_a_failed_job_is_onl
   def fails():
     raise RuntimeError("no such program")
 
+  def compiles():
+    f.lower(spec, key_spec).compile()
+    return "compiled"
+
   logs = []
   jobs = {
     "broken": fails,
-    "f": lambda: f.lower(spec, key_spec).compile() and 7,
+    "f": compiles,
   }
   compiling = ahead.CompileAhead(jobs, logs.append, workers=2)
   assert not compiling.started  # started by the first chunk (or a wait), not when built
   compiling.start_once()
   seconds = compiling.wait()
-  assert seconds["broken"] is None and seconds["f"] > 0 and compiling.results["f"] == 7
+  assert seconds["broken"] is None and seconds["f"] > 0 and compiling.results["f"] == "compiled"
   assert len(logs) == 1 and "warning: compiling broken ahead failed" in logs[0]
   with compile_seconds() as compiled:
     out = f(x, key)

@@ -26,9 +26,9 @@ import numpy as np
 from eval import provenance
 from eval.agents import rollout_route_sets
 from eval.bench.common import machine_info
-from rsdrl.compile_events import compile_seconds
 from eval.table.scoring import route_envs_of
 from rsdrl import agent_file
+from rsdrl.compile_events import compile_seconds
 
 CASES = {  # name: (one_batch, until_done)
   "per_agent_set_full": (False, False),
