@@ -161,6 +161,36 @@ def test_parts_and_names():
   assert longer.discount == 0.999 and "num_obstacles" not in dict(longer.env_overrides)
 
 
+def test_parts_of_several_pixel_seeds_and_the_seeds_counted_once(tmp_path):
+  paper = protocol.PAPER_PROTOCOL
+  batched = protocol.with_seeds_per_part(paper, 3)
+  names = {p.name for p in protocol.parts(batched)}
+  assert {"sac-fusion.s0-2", "ddpg-image.s0-2", "sac-sensor.s0-2"} <= names
+  assert "sac-fusion.s0" not in names
+  # Three vmapped seeds train as three one-seed parts do: only the seeds differ.
+  three = protocol.make_config(batched, protocol.part_named(paper, "sac-fusion.s0-2")).to_dict()
+  one = protocol.make_config(paper, protocol.part_named(paper, "sac-fusion.s0")).to_dict()
+  assert {k for k in one if one[k] != three[k]} == {"num_seeds"}
+  assert three["conv_impl"] == "patches"
+  assert protocol.part_named(paper, "sac-fusion-discount0.999.s1-2").seeds == (1, 2)
+  for bad in ("sac-fusion.s0-5", "sac-fusion.s2-1", "sac-fusion.s0-0", "sac-fusionx.s0", "x"):
+    assert protocol.part_named(paper, bad) is None
+  with pytest.raises(ValueError, match="1 to 3"):
+    protocol.with_seeds_per_part(paper, 0)
+
+  def payload(name):
+    config = protocol.make_config(paper, protocol.part_named(paper, name))
+    return {"part": name, "config": json.loads(json.dumps(config.to_dict()))}
+
+  # A part of three seeds joins one-seed parts of other rows under the paper protocol...
+  done = {n: payload(n) for n in ("sac-fusion.s0-2", "sac-image.s0", "sac-image.s1")}
+  protocol.check_not_stale(paper, tmp_path, done)
+  # ...but never one of its own row that shares a seed.
+  done["sac-fusion.s1"] = payload("sac-fusion.s1")
+  with pytest.raises(ValueError, match=r"share seeds.*sac-fusion\.s0-2 and sac-fusion\.s1"):
+    protocol.check_not_stale(paper, tmp_path, done)
+
+
 @pytest.mark.slow
 def test_small_table_end_to_end(tmp_path):
   """One real part of the tiny protocol (SAC sensor, 2 vmapped seeds), then the full report."""

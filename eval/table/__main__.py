@@ -4,6 +4,7 @@ the 25 held-out routes and kept as OUT/parts/<part>.json; a done part never runs
     python -m eval.table --list                      # the parts and which are done
     python -m eval.table --time-limit 540            # run pending parts that fit, then report
     python -m eval.table --part sac-fusion.s0        # one part, then report
+    python -m eval.table --seeds-per-part 3 --part sac-fusion.s0-2  # three seeds in one part
     python -m eval.table --report                    # only rewrite the report from done parts
     python -m eval.table --rescore                   # score the kept agents again, no training
     python -m eval.table --small --out /tmp/t1       # the tiny CPU variant (tests, SMALL=1)
@@ -29,8 +30,10 @@ from eval.table.protocol import (
   RESULTS,
   check_not_stale,
   load_parts,
+  overlapping,
   parts,
   stale_keys,
+  with_seeds_per_part,
 )
 from eval.table.report import report
 from rsdrl.checkpoint import RunError
@@ -50,6 +53,12 @@ def _parser() -> argparse.ArgumentParser:
   parser.add_argument("--time-limit", type=float, help="seconds for this command, in total")
   parser.add_argument("--redo-incomplete", action="store_true")
   parser.add_argument("--no-extra", action="store_true", help="only the six main rows")
+  parser.add_argument(
+    "--seeds-per-part",
+    type=int,
+    help="seeds trained side by side (vmapped) in each image and fusion part, one program "
+    "(default: the protocol's, 1 for the paper); a part names its seeds, e.g. sac-fusion.s0-2",
+  )
   parser.add_argument("--list", action="store_true", help="list the parts and their status")
   parser.add_argument("--report", action="store_true", help="only rewrite the report")
   parser.add_argument(
@@ -79,6 +88,8 @@ def _list(protocol: dict, out: Path, extra: bool) -> int:
       state = "done" if done[p.name]["complete"] else "incomplete"
       if stale_keys(protocol, done[p.name]):
         state += ", under other settings (stale)"
+    elif overlapping(protocol, done, p):
+      state = f"seeds done in {', '.join(overlapping(protocol, done, p))}"
     print(f"{p.name:<32} {state}")
   return 0
 
@@ -100,6 +111,11 @@ def main(argv=None) -> int:
   if args.time_limit is not None and not args.time_limit > 0:
     parser.error(f"--time-limit must be positive seconds, got {args.time_limit}")
   protocol = PROTOCOLS["small" if args.small else args.protocol or "paper"]
+  if args.seeds_per_part is not None:
+    try:
+      protocol = with_seeds_per_part(protocol, args.seeds_per_part)
+    except ValueError as e:
+      parser.error(f"--seeds-per-part: {e}")
   if args.out:
     out = Path(args.out)
   elif protocol["name"] == "paper":

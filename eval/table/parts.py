@@ -15,7 +15,15 @@ import jax
 import envs  # first: its quiet mjx import (envs/brax_compat.py)
 from eval import evaluate, provenance
 from eval.curves import read_metrics
-from eval.table.protocol import Part, check_not_stale, load_parts, make_config, parts
+from eval.table.protocol import (
+  Part,
+  check_not_stale,
+  load_parts,
+  make_config,
+  overlapping,
+  part_named,
+  parts,
+)
 from eval.table.report import report
 from eval.table.scoring import compile_scoring, evaluate_run
 from rsdrl import agent_file
@@ -265,12 +273,8 @@ def rescore(protocol: dict, out: Path, only: list[str] | None = None, log=print)
       "seconds": time.perf_counter() - start,
     }
     evaluate.write_json(out / "parts" / f"{name}.json", payload)
-    _log_scores(log, _part_named(protocol, name), payload)
+    _log_scores(log, part_named(protocol, name), payload)
   return report(protocol, out, log=log)
-
-
-def _part_named(protocol: dict, name: str) -> Part:
-  return next(p for p in parts(protocol) if p.name == name)
 
 
 def _todo(protocol: dict, only: list[str] | None, extra: bool) -> list[Part]:
@@ -309,6 +313,11 @@ def run_table(
           "done" if done[part.name]["complete"] else "incomplete (--redo-incomplete reruns it)"
         )
         log(f"skipped {part.name}: already {state}")
+      continue
+    if overlapping(protocol, done, part):
+      log(
+        f"skipped {part.name}: its seeds are done in {', '.join(overlapping(protocol, done, part))}"
+      )
       continue
     left = None if time_limit is None else time_limit - (time.perf_counter() - start)
     if left is not None and left < protocol.get("min_part_s", 60):

@@ -171,6 +171,43 @@ def parts(protocol: dict, extra: bool = True) -> list[Part]:
   return out
 
 
+def with_seeds_per_part(protocol: dict, n: int) -> dict:
+  """The protocol with ``n`` seeds trained side by side (vmapped) in each image and fusion part,
+  each seed's training as before; such a part is named by its seeds (``sac-fusion.s0-2``)."""
+  seeds = len(protocol["seeds"])
+  if not 1 <= n <= seeds:
+    raise ValueError(f"seeds per part must be 1 to {seeds} (the protocol's seeds), got {n}")
+  per_part = {**protocol["seeds_per_part"], "image": n, "fusion": n}
+  return {**protocol, "seeds_per_part": per_part}
+
+
+def part_named(protocol: dict, name: str) -> Part | None:
+  """The part ``name`` names, of any run of the protocol's seeds (parts run with another number
+  of seeds per part count as well); None if it names none."""
+  row_name, _, seeds = name.rpartition(".s")
+  rows = {r.name: r for r in MAIN_ROWS + EXTRA_ROWS}
+  first, _, last = seeds.partition("-")
+  if row_name not in rows or not first.isdigit() or not (last or first).isdigit():
+    return None
+  seeds = tuple(range(int(first), int(last or first) + 1))
+  if not seeds:
+    return None
+  part = Part(rows[row_name], seeds)
+  if part.name != name or not set(part.seeds) <= set(protocol["seeds"]):
+    return None
+  return part
+
+
+def overlapping(protocol: dict, done: dict[str, dict], part: Part) -> list[str]:
+  """The done parts of ``part``'s row that share a seed with it (other than itself)."""
+  out = []
+  for name in done:
+    other = part_named(protocol, name)
+    if other and name != part.name and other.row == part.row and set(other.seeds) & set(part.seeds):
+      out.append(name)
+  return out
+
+
 def make_config(protocol: dict, part: Part) -> Config:
   """The part's resolved training config; its budget is the protocol's episodes per seed."""
   env = {**protocol["env"], **dict(part.row.env)}
@@ -228,10 +265,10 @@ def stale_keys(protocol: dict, payload: dict) -> dict[str, tuple]:
   """{key: (stored, now)} for each training setting where a done part differs from what the
   protocol would run today (a protocol change since the part ran). Keys only one side has are
   not compared (a field added to Config since)."""
-  by_name = {p.name: p for p in parts(protocol)}
-  if payload["part"] not in by_name:
+  part = part_named(protocol, payload["part"])
+  if part is None:
     return {"part": (payload["part"], None)}
-  config = make_config(protocol, by_name[payload["part"]])
+  config = make_config(protocol, part)
   now = json.loads(json.dumps(config.to_dict()))
   then = payload["config"]
   return {
@@ -242,8 +279,9 @@ def stale_keys(protocol: dict, payload: dict) -> dict[str, tuple]:
 
 
 def check_not_stale(protocol: dict, out: Path, done: dict[str, dict]) -> None:
-  """Refuses a table that would mix protocols: raises, naming each part run under other
-  settings, before anything is trained or written."""
+  """Refuses a table that would mix protocols or count a seed twice: raises, naming each part
+  run under other settings (or sharing a seed with another), before anything is trained or
+  written."""
   stale = {name: stale_keys(protocol, p) for name, p in done.items()}
   stale = {name: keys for name, keys in stale.items() if keys}
   if stale:
@@ -258,4 +296,12 @@ def check_not_stale(protocol: dict, out: Path, done: dict[str, dict]) -> None:
       + "\n".join(lines)
       + f"\nMove them out of {out}/parts (e.g. to a folder of their own, as "
       "docs/results/table1_u8/), or pass --out to build the table elsewhere."
+    )
+  twice = {n: overlapping(protocol, done, part_named(protocol, n)) for n in sorted(done)}
+  twice = {n: others for n, others in twice.items() if others}
+  if twice:
+    raise ValueError(
+      "done parts share seeds, and the table would count them twice: "
+      + "; ".join(f"{n} and {', '.join(o)}" for n, o in twice.items())
+      + f". Move one of each pair out of {out}/parts."
     )
