@@ -93,7 +93,7 @@ TIME_LIMIT ?=
 SEEDS_PER_PART ?=
 SMALL ?= 0
 TABLE_OUT ?=
-table: $(STAMP)  ## Table I under the paper protocol, in parts -> docs/results/table1/: PART=... TIME_LIMIT=s SMALL=1
+table: $(STAMP)  ## Table I under the paper protocol, in parts -> docs/results/table1/: PART=... TIME_LIMIT=s SEEDS_PER_PART=n SMALL=1 TABLE_OUT=dir
 	$(PY) -m eval.table $(if $(filter 1,$(SMALL)),--small) $(if $(TABLE_OUT),--out $(TABLE_OUT)) \
 	  $(foreach p,$(PART),--part $(p)) $(if $(TIME_LIMIT),--time-limit $(TIME_LIMIT)) \
 	  $(if $(SEEDS_PER_PART),--seeds-per-part $(SEEDS_PER_PART))
@@ -104,7 +104,7 @@ bench-env: $(STAMP)  ## env steps/s (physics, sensor, fusion) at several batch s
 bench: $(STAMP)  ## learner grad steps/s per variant and batch, full loop, memory -> docs/results/bench_<backend>.json (BENCH_ARGS="--tiny ...")
 	$(PY) -m eval.bench $(BENCH_ARGS)
 
-bench-gpu: $(STAMP)  ## the pending GPU parts of the learner / env measurements, each one JSON -> docs/results/ (TIME_LIMIT=s)
+bench-gpu: $(STAMP)  ## the pending GPU parts of the learner / env measurements, each one JSON -> docs/results/ (PART=name TIME_LIMIT=s)
 	$(PY) -m eval.bench.plan $(if $(TIME_LIMIT),--time-limit $(TIME_LIMIT)) $(foreach p,$(PART),--part $(p))
 
 bench-plots: $(STAMP)  ## throughput against envs and batch size, from the committed bench JSONs -> docs/results/bench_*_scaling.png
