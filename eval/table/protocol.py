@@ -25,8 +25,8 @@ PAPER_PROTOCOL = {
   # budget stops the run (learned agents drive 350-550 steps per episode).
   "steps_per_episode": 400,
   "seeds": (0, 1, 2),
-  # Seeds trained side by side (vmapped) in one part, per obs. A one-seed image part takes about
-  # 6 minutes on one H100; vmapped conv seeds cost more than separate ones (docs/perf_notes.md).
+  # Seeds trained side by side (vmapped) in one part, per obs; `--seeds-per-part` sets the image
+  # and fusion rows' (docs/perf_notes.md weighs one seed per part against three).
   "seeds_per_part": {"sensor": 3, "image": 1, "fusion": 1},
   # A part starts only with at least this many seconds of `--time-limit` left: one started with
   # less only ends incomplete (a part cannot resume).
