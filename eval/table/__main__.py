@@ -88,8 +88,8 @@ def _list(protocol: dict, out: Path, extra: bool) -> int:
       state = "done" if done[p.name]["complete"] else "incomplete"
       if stale_keys(protocol, done[p.name]):
         state += ", under other settings (stale)"
-    elif overlapping(protocol, done, p):
-      state = f"seeds done in {', '.join(overlapping(protocol, done, p))}"
+    elif others := overlapping(protocol, done, p):
+      state = f"seeds done in {', '.join(others)}"
     print(f"{p.name:<32} {state}")
   return 0
 

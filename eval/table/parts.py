@@ -29,8 +29,8 @@ from eval.table.scoring import compile_scoring, evaluate_run
 from rsdrl import agent_file
 from rsdrl.ahead import by_default
 from rsdrl.compile_events import compile_seconds
-from rsdrl.val_best import read_val_best
 from rsdrl.loop import run
+from rsdrl.val_best import read_val_best
 
 
 class Interrupted(Exception):
@@ -314,10 +314,8 @@ def run_table(
         )
         log(f"skipped {part.name}: already {state}")
       continue
-    if overlapping(protocol, done, part):
-      log(
-        f"skipped {part.name}: its seeds are done in {', '.join(overlapping(protocol, done, part))}"
-      )
+    if others := overlapping(protocol, done, part):
+      log(f"skipped {part.name}: its seeds are done in {', '.join(others)}")
       continue
     left = None if time_limit is None else time_limit - (time.perf_counter() - start)
     if left is not None and left < protocol.get("min_part_s", 60):
