@@ -112,6 +112,7 @@ class Throughput:
     self.t_loop = time.perf_counter()
     self.t_steady, self.steady_env, self.steady_grad, self.compile_s = 0.0, 0, 0, None
     self.total_env, self.total_grad = 0, 0
+    self.first_chunk_stages = {}  # the compile stages' seconds of the first chunk
 
   def add(self, seconds: float, env: int, grad: int) -> None:
     """One chunk of ``env`` env steps and ``grad`` gradient steps that took ``seconds``."""
@@ -140,6 +141,7 @@ class Throughput:
       "env_sps_incl_compile": total_env / wall,
       "grad_sps_incl_compile": total_grad / wall,
       "first_chunk_s": self.compile_s,
+      "first_chunk_compile_s": {k: round(v, 3) for k, v in self.first_chunk_stages.items()},
       "wall_s": wall,
       "env_steps": total_env,
       "grad_steps": total_grad,

@@ -72,8 +72,11 @@ def run(
   run_dir = Path(run_dir)
   if not config.resolved:
     config = presets.resolve(config)
+  t0 = time.perf_counter()
   trainer, meta = _setup(config, env, run_dir, resume, log, eval_env, val_env)
+  t1 = time.perf_counter()
   training = _Run(config, run_dir, trainer, log, log_debug, resume_hint, on_record)
+  setup_s = {"trainer": t1 - t0, "init": time.perf_counter() - t1}
   meta = training.restore(meta, resume, env)
   sizes = trainer.sizes
   start_epoch = int(training.state.iteration) // sizes.steps_per_epoch
@@ -96,7 +99,7 @@ def run(
     # evaluation waiting for both; the later jobs follow as a worker frees.
     training.ahead = ahead_lib.CompileAhead(jobs, log, workers=2)
   perf = training.epochs(start_epoch, meta, resume).perf(trainer, training.stopped_by)
-  perf["compiled_ahead"] = training.ahead_report
+  perf["compiled_ahead"], perf["setup_s"] = training.ahead_report, setup_s
   if training.primary:
     (run_dir / "perf.json").write_text(json.dumps(perf, indent=2))
   return {
@@ -287,9 +290,13 @@ class _Run:
     chunk_env = sizes.chunk_steps * sizes.num_envs * sizes.num_seeds
     while len(chunks) < self.chunks_per_epoch and stop.agreed() is None:
       t_chunk = time.perf_counter()
-      self.state, sums = self.trainer.chunk(self.state)
-      sums = jax.device_get(sums)
+      first = self.throughput.compile_s is None  # its compile's stages go to perf.json
+      with compile_seconds() if first else nullcontext() as compiled:
+        self.state, sums = self.trainer.chunk(self.state)
+        sums = jax.device_get(sums)
       seconds = time.perf_counter() - t_chunk
+      if first:
+        self.throughput.first_chunk_stages = compiled
       grad = int(sums["learned"]) * sizes.updates_per_step * sizes.num_seeds
       self.throughput.add(seconds, chunk_env, grad)
       chunks.append(sums)

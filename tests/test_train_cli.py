@@ -160,6 +160,9 @@ def test_short_run_outputs_resume_and_refusals(tmp_path, capsys, caplog):
   perf = json.loads((run / "perf.json").read_text())
   assert perf["backend"] == "cpu" and perf["env_sps"] > 0 and perf["grad_sps"] > 0
   assert perf["chunk_traces"] == 1
+  # The first chunk's trace (never cached across processes) lies inside that chunk's seconds.
+  assert 0 < perf["first_chunk_compile_s"]["jaxpr_trace_duration"] <= perf["first_chunk_s"]
+  assert perf["setup_s"]["trainer"] > 0 and perf["setup_s"]["init"] > 0
 
   # Resume (config from the checkpoint, new budget) continues at the saved step.
   before, _ = val_best_lib.read_val_best(run)

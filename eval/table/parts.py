@@ -86,9 +86,11 @@ def curve_rows(metrics_path: Path, num_seeds: int) -> list[dict]:
 def _train(
   config, part: Part, run_dir: Path, time_limit: float | None, log, compile_ahead: bool, jobs
 ) -> tuple[dict, float]:
-  """The part's training run from scratch: (the loop's result, seconds). Raises Interrupted
-  when a user's signal (not the time limit) stopped it."""
+  """The part's training run from scratch: (the loop's result with "envs_s", the seconds of
+  building its envs; its training seconds). Raises Interrupted when a user's signal (not the
+  time limit) stopped it."""
   env_keys = {**dict(config.env_overrides), "obs": config.obs}
+  t_envs = time.perf_counter()
   env = envs.make(config.env, env_keys)
   eval_env = envs.make(config.env, env_keys, held_out=True)
   val_env = envs.make(config.env, env_keys, validation=True) if config.val_every else None
@@ -96,6 +98,7 @@ def _train(
     shutil.rmtree(run_dir)  # an unfinished attempt: parts restart from scratch
   log(f"part {part.name}: {config.algo}/{config.obs}, seeds {part.seeds}, {run_dir}")
   start = time.perf_counter()
+  envs_s = start - t_envs
   # A part is never resumed (an unfinished attempt restarts), so the loop's stop line gets no
   # "--resume" hint; the lines below say what happens to the part.
   with _TimeLimit(time_limit) as limit:
@@ -120,7 +123,7 @@ def _train(
       "the next time it runs)"
     )
     raise Interrupted(stopped)
-  return result, train_s
+  return {**result, "envs_s": envs_s}, train_s
 
 
 def _agent_sets(config) -> tuple[str, ...]:
@@ -224,6 +227,7 @@ def run_part(
       "env_steps_per_seed": result["env_steps"],
       "episodes_per_seed": episodes_per_seed,
       "train_s": train_s,
+      "envs_s": result["envs_s"],  # building the envs, before train_s
       "eval_s": time.perf_counter() - start,
       # The compile stages' seconds inside eval_s, and the scoring's compile beside the
       # training (its seconds, and how long the scoring waited for it at the end).
