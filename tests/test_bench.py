@@ -423,3 +423,23 @@ def test_scoring_bench_counts_nested_compile_stages_once():
   wall = time.perf_counter() - start
   assert 0 < seconds["jaxpr_trace_duration"] <= wall
   assert 0 < seconds["backend_compile_duration"] <= wall
+
+
+def test_compile_bench_refuses_a_bad_part_and_records_a_flag_set_xla_rejects(
+  tmp_path, monkeypatch, capsys
+):
+  """eval.bench.compile: a part it cannot run is refused before any process starts; a set of
+  XLA flags that XLA rejects becomes a row with the reason, and the bench exits 1."""
+  from eval.bench import compile as bench_compile
+
+  out = tmp_path / "compile.json"
+  with pytest.raises(SystemExit):
+    bench_compile.main(["--part", "sac-fusion.s9", "--out", str(out)])
+  assert "'sac-fusion.s9' names no part of the paper protocol" in capsys.readouterr().err
+  assert not out.exists()
+  monkeypatch.setitem(bench_compile.CASES, "bad", "--xla_no_such_flag=1")
+  argv = ["--small", "--part", "sac-sensor.s0-1", "--cases", "bad", "--out", str(out)]
+  assert bench_compile.main(argv) == 1
+  (row,) = json.loads(out.read_text())["rows"]
+  assert row["case"] == "bad" and row["xla_flags"].endswith("--xla_no_such_flag=1")
+  assert "no_such_flag" in row["error"] and "first_chunk_s" not in row

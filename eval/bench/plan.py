@@ -98,6 +98,14 @@ PARTS = {
     ["--algos", "sac", "ddpg"],
     420,
   ),
+  # The seconds before a part's steady loop per set of XLA flags (eval/bench/compile.py): the
+  # Table I part's setup, its first chunk's trace / lowering / XLA compile, then its steady chunks.
+  "compile": (
+    "bench_gpu_compile.json",
+    "eval.bench.compile",
+    ["--part", "sac-fusion.s0", "--chunks", "20"],
+    420,
+  ),
   # Scoring a part (eval/bench/scoring.py): a SAC image part's kept agents on both readings,
   # one agent set at a time or side by side, to the routes' end or for every step.
   "scoring": (

@@ -1,0 +1,151 @@
+"""The seconds before a Table I part's steady loop, per set of XLA flags: building its training
+env, the trainer and its init, the first chunk's trace, lowering and XLA compile, then the
+steady chunks after learning starts (what a flag that compiles faster may cost in the loop).
+Each flag set runs in a process of its own (XLA reads ``XLA_FLAGS`` once, at start), with the
+persistent compilation cache off.
+
+    python -m eval.bench.compile --out docs/results/bench_gpu_compile.json
+    python -m eval.bench.compile --small --cases default --out /tmp/c.json   # the CPU check
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+
+# name: the XLA flags added to the environment's XLA_FLAGS.
+CASES = {
+  "default": "",
+  # Fewer (or no) candidate kernels timed per convolution / GEMM while compiling.
+  "autotune_1": "--xla_gpu_autotune_level=1",
+  "autotune_0": "--xla_gpu_autotune_level=0",
+  # GEMMs through cuBLAS only: no Triton GEMM fusions to generate and time.
+  "no_triton_gemm": "--xla_gpu_enable_triton_gemm=false",
+}
+_MARK = "compile-bench: "  # the child's result line on stdout
+
+
+def measure(part_name: str, chunks: int, small: bool) -> dict:
+  """One process's reading: the setup's and the first chunk's seconds, then ``chunks`` steady
+  chunks (every iteration with its updates)."""
+  import jax
+  import numpy as np
+
+  import envs  # first: its quiet mjx import (envs/brax_compat.py)
+  from eval.bench.common import machine_info
+  from eval.table.protocol import PROTOCOLS, make_config, part_named
+  from rsdrl.compile_events import compile_seconds
+  from rsdrl.trainer import make_train
+
+  jax.config.update("jax_enable_compilation_cache", False)
+  protocol = PROTOCOLS["small" if small else "paper"]
+  config = make_config(protocol, part_named(protocol, part_name))
+  t0 = time.perf_counter()
+  env = envs.make(config.env, {**dict(config.env_overrides), "obs": config.obs})
+  t1 = time.perf_counter()
+  trainer = make_train(config, env)
+  t2 = time.perf_counter()
+  state = jax.block_until_ready(trainer.init(jax.random.PRNGKey(config.seed)))
+  t3 = time.perf_counter()
+  with compile_seconds() as stages:
+    state, sums = trainer.chunk(state)
+    jax.device_get(sums)
+  t4 = time.perf_counter()
+  steps, steady, limit = trainer.sizes.chunk_steps, [], 1000
+  while len(steady) < chunks and limit:
+    t = time.perf_counter()
+    state, sums = trainer.chunk(state)
+    learned = int(jax.device_get(sums)["learned"])
+    if learned == steps:  # a chunk of random steps only, or across learning_starts, is left out
+      steady.append(time.perf_counter() - t)
+    limit -= 1
+  updates = steps * trainer.sizes.updates_per_step
+  return {
+    "machine": machine_info(),
+    "part": part_name,
+    "num_seeds": trainer.sizes.num_seeds,
+    "env_s": t1 - t0,
+    "trainer_s": t2 - t1,
+    "init_s": t3 - t2,
+    "first_chunk_s": t4 - t3,
+    "first_chunk_compile_s": {k: round(v, 3) for k, v in stages.items()},
+    "steady_chunks": len(steady),
+    "steady_chunk_s": float(np.median(steady)) if steady else None,
+    # Each iteration of a chunk: one env step of every env, then its updates.
+    "ms_per_update_incl_env": 1e3 * float(np.median(steady)) / updates if steady else None,
+    "chunk_executables": trainer.chunk._cache_size(),
+  }
+
+
+def _child(case: str, args) -> dict:
+  """``measure`` in a new process under the case's flags; its result, or why there is none."""
+  flags = " ".join(f for f in (os.environ.get("XLA_FLAGS", ""), CASES[case]) if f)
+  cmd = [sys.executable, "-m", "eval.bench.compile", "--child", "--part", args.part]
+  cmd += ["--chunks", str(args.chunks)] + (["--small"] if args.small else [])
+  start = time.perf_counter()
+  try:
+    done = subprocess.run(
+      cmd,
+      check=False,
+      env={**os.environ, "XLA_FLAGS": flags},
+      capture_output=True,
+      text=True,
+      timeout=args.case_timeout,
+    )
+  except subprocess.TimeoutExpired:
+    return {"case": case, "xla_flags": flags, "error": f"timeout after {args.case_timeout} s"}
+  lines = [x for x in done.stdout.splitlines() if x.startswith(_MARK)]
+  if done.returncode != 0 or not lines:
+    tail = (done.stderr or done.stdout).strip().splitlines()[-3:]
+    return {"case": case, "xla_flags": flags, "error": f"exit {done.returncode}: {tail}"}
+  result = json.loads(lines[-1][len(_MARK) :])
+  return {"case": case, "xla_flags": flags, "process_s": time.perf_counter() - start, **result}
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser(prog="python -m eval.bench.compile", description=__doc__)
+  p.add_argument(
+    "--part", default="sac-fusion.s0", help="a Table I part, e.g. sac-fusion.s0-2 for 3 seeds"
+  )
+  p.add_argument("--cases", nargs="+", default=list(CASES), choices=CASES)
+  p.add_argument("--chunks", type=int, default=20, help="steady chunks timed per case")
+  p.add_argument("--case-timeout", type=float, default=300.0, help="seconds per case")
+  p.add_argument("--small", action="store_true", help="the small protocol's part (CPU check)")
+  p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+  p.add_argument("--out", help="the JSON to write (not with --child)")
+  args = p.parse_args(argv)
+  if args.child:
+    result = measure(args.part, args.chunks, args.small)
+    print(_MARK + json.dumps(result), flush=True)
+    return 0
+  from eval import provenance
+  from eval.table.protocol import PROTOCOLS, part_named
+
+  if args.out is None:
+    p.error("--out is required")
+  if problem := provenance.output_problem(args.out):
+    p.error(f"--out {args.out}: {problem}")
+  protocol = PROTOCOLS["small" if args.small else "paper"]
+  if part_named(protocol, args.part) is None:  # checked before any process starts
+    p.error(
+      f"--part {args.part!r} names no part of the {protocol['name']} protocol "
+      "(python -m eval.table --list names them; a seed range such as .s0-2 is one part)"
+    )
+  if args.chunks < 1:
+    p.error(f"--chunks must be at least 1, got {args.chunks}")
+  rows = []
+  for case in args.cases:
+    rows.append(_child(case, args))
+    print(json.dumps({k: v for k, v in rows[-1].items() if k != "machine"}), flush=True)
+    machine = next((r["machine"] for r in rows if "machine" in r), None)
+    payload = {"machine": machine, "args": vars(args), "rows": rows}
+    provenance.write_atomic(args.out, json.dumps(payload, indent=1) + "\n")
+  return 1 if any("error" in r for r in rows) else 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
