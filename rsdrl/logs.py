@@ -114,10 +114,11 @@ class Throughput:
     self.total_env, self.total_grad = 0, 0
     self.first_chunk_stages = {}  # the compile stages' seconds of the first chunk
 
-  def add(self, seconds: float, env: int, grad: int) -> None:
-    """One chunk of ``env`` env steps and ``grad`` gradient steps that took ``seconds``."""
+  def add(self, seconds: float, env: int, grad: int, stages: dict | None = None) -> None:
+    """One chunk of ``env`` env steps and ``grad`` gradient steps that took ``seconds``; the
+    first chunk's ``stages``: its compile stages' seconds (``compile_seconds``)."""
     if self.compile_s is None:
-      self.compile_s = seconds
+      self.compile_s, self.first_chunk_stages = seconds, stages or {}
     else:
       self.t_steady, self.steady_env, self.steady_grad = (
         self.t_steady + seconds,

@@ -76,7 +76,8 @@ def run(
   trainer, meta = _setup(config, env, run_dir, resume, log, eval_env, val_env)
   t1 = time.perf_counter()
   training = _Run(config, run_dir, trainer, log, log_debug, resume_hint, on_record)
-  setup_s = {"trainer": t1 - t0, "init": time.perf_counter() - t1}
+  jax.block_until_ready(training.state)
+  setup_s = {"trainer": round(t1 - t0, 3), "init": round(time.perf_counter() - t1, 3)}
   meta = training.restore(meta, resume, env)
   sizes = trainer.sizes
   start_epoch = int(training.state.iteration) // sizes.steps_per_epoch
@@ -291,14 +292,12 @@ class _Run:
     while len(chunks) < self.chunks_per_epoch and stop.agreed() is None:
       t_chunk = time.perf_counter()
       first = self.throughput.compile_s is None  # its compile's stages go to perf.json
-      with compile_seconds() if first else nullcontext() as compiled:
+      with compile_seconds() if first else nullcontext() as stages:
         self.state, sums = self.trainer.chunk(self.state)
         sums = jax.device_get(sums)
       seconds = time.perf_counter() - t_chunk
-      if first:
-        self.throughput.first_chunk_stages = compiled
       grad = int(sums["learned"]) * sizes.updates_per_step * sizes.num_seeds
-      self.throughput.add(seconds, chunk_env, grad)
+      self.throughput.add(seconds, chunk_env, grad, stages)
       chunks.append(sums)
       if self.ahead is not None:
         self.ahead.start_once()  # after the first chunk's trace and compile

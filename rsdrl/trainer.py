@@ -239,9 +239,7 @@ def _make_chunk(config: Config, sizes: Sizes, env_step, updates, traces: dict):
   def chunk(state: TrainState):
     """``chunk_steps`` iterations; returns sums (per seed) that ``epoch_metrics`` combines."""
     traces["chunk"] += 1  # Python side effect: runs once per trace, never per call
-    # Under jit the updates are traced once: the shape of their losses and the cond's branch
-    # share that trace.
-    vupdates = jax.jit(jax.vmap(updates))
+    vupdates = jax.jit(jax.vmap(updates))  # one trace for the loss shape and the cond's branch
     loss_shape = jax.eval_shape(vupdates, state.seeds)[1]
 
     def skip(seeds):

@@ -294,6 +294,36 @@ def test_bench_plan_runs_pending_parts_once(tmp_path, monkeypatch, capsys):
   assert "ok: done" in capsys.readouterr().out
 
 
+def test_bench_plan_kills_a_timed_out_part_with_the_processes_it_started(
+  tmp_path, monkeypatch, capsys
+):
+  """A part past its time is killed with its process group: a process it started (as
+  eval.bench.compile starts one per flag set) does not go on using the device."""
+  from eval.bench import plan as bench_plan
+
+  pid_file = tmp_path / "grandchild.pid"
+  (tmp_path / "slow_part.py").write_text(
+    "import subprocess, sys, time\n"
+    "p = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(60)'])\n"
+    f"open({str(pid_file)!r}, 'w').write(str(p.pid))\n"
+    "time.sleep(60)\n"
+  )
+  monkeypatch.setenv("PYTHONPATH", f"{tmp_path}{os.pathsep}{os.environ.get('PYTHONPATH', '')}")
+  monkeypatch.setattr(bench_plan, "RESULTS", tmp_path / "none")
+  monkeypatch.setattr(bench_plan, "PARTS", {"slow": ("slow.json", "slow_part", [], 2)})
+  assert bench_plan.main(["--out", str(tmp_path / "out")]) == 1
+  assert "slow: exit timeout" in capsys.readouterr().out
+  pid = int(pid_file.read_text())
+  for _ in range(50):  # the kill is sent; the process may take a moment to go
+    try:
+      os.kill(pid, 0)
+    except ProcessLookupError:
+      break
+    time.sleep(0.1)
+  else:
+    pytest.fail(f"the part's own process {pid} outlived the part")
+
+
 @pytest.mark.parametrize(
   "argv,message",
   [

@@ -20,7 +20,8 @@ import time
 # name: the XLA flags added to the environment's XLA_FLAGS.
 CASES = {
   "default": "",
-  # Fewer (or no) candidate kernels timed per convolution / GEMM while compiling.
+  # Level 1: every candidate kernel of a GEMM / conv still timed, without the buffers'
+  # initialisation and the correctness check (the default is 4); level 0: no autotuning.
   "autotune_1": "--xla_gpu_autotune_level=1",
   "autotune_0": "--xla_gpu_autotune_level=0",
   # GEMMs through cuBLAS only: no Triton GEMM fusions to generate and time.
@@ -39,6 +40,7 @@ def measure(part_name: str, chunks: int, small: bool) -> dict:
   from eval.bench.common import machine_info
   from eval.table.protocol import PROTOCOLS, make_config, part_named
   from rsdrl.compile_events import compile_seconds
+  from rsdrl.logs import cache_size
   from rsdrl.trainer import make_train
 
   jax.config.update("jax_enable_compilation_cache", False)
@@ -63,6 +65,8 @@ def measure(part_name: str, chunks: int, small: bool) -> dict:
     if learned == steps:  # a chunk of random steps only, or across learning_starts, is left out
       steady.append(time.perf_counter() - t)
     limit -= 1
+  if len(steady) < chunks:
+    raise RuntimeError(f"{len(steady)} of {chunks} chunks with every iteration's updates ran")
   updates = steps * trainer.sizes.updates_per_step
   return {
     "machine": machine_info(),
@@ -74,11 +78,18 @@ def measure(part_name: str, chunks: int, small: bool) -> dict:
     "first_chunk_s": t4 - t3,
     "first_chunk_compile_s": {k: round(v, 3) for k, v in stages.items()},
     "steady_chunks": len(steady),
-    "steady_chunk_s": float(np.median(steady)) if steady else None,
+    "steady_chunk_s": float(np.median(steady)),
     # Each iteration of a chunk: one env step of every env, then its updates.
-    "ms_per_update_incl_env": 1e3 * float(np.median(steady)) / updates if steady else None,
-    "chunk_executables": trainer.chunk._cache_size(),
+    "ms_per_update_incl_env": 1e3 * float(np.median(steady)) / updates,
+    "chunk_executables": cache_size(trainer.chunk),
   }
+
+
+def _tail(text) -> list[str]:
+  """The last lines of a process's output (bytes or str; None: none)."""
+  if isinstance(text, bytes):
+    text = text.decode(errors="replace")
+  return (text or "").strip().splitlines()[-3:]
 
 
 def _child(case: str, args) -> dict:
@@ -96,12 +107,13 @@ def _child(case: str, args) -> dict:
       text=True,
       timeout=args.case_timeout,
     )
-  except subprocess.TimeoutExpired:
-    return {"case": case, "xla_flags": flags, "error": f"timeout after {args.case_timeout} s"}
+  except subprocess.TimeoutExpired as e:
+    error = f"timeout after {args.case_timeout} s: {_tail(e.stderr)}"
+    return {"case": case, "xla_flags": flags, "error": error}
   lines = [x for x in done.stdout.splitlines() if x.startswith(_MARK)]
   if done.returncode != 0 or not lines:
-    tail = (done.stderr or done.stdout).strip().splitlines()[-3:]
-    return {"case": case, "xla_flags": flags, "error": f"exit {done.returncode}: {tail}"}
+    error = f"exit {done.returncode}: {_tail(done.stderr or done.stdout)}"
+    return {"case": case, "xla_flags": flags, "error": error}
   result = json.loads(lines[-1][len(_MARK) :])
   return {"case": case, "xla_flags": flags, "process_s": time.perf_counter() - start, **result}
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -104,7 +105,7 @@ PARTS = {
     "bench_gpu_compile.json",
     "eval.bench.compile",
     ["--part", "sac-fusion.s0", "--chunks", "20"],
-    420,
+    480,
   ),
   # Scoring a part (eval/bench/scoring.py): a SAC image part's kept agents on both readings,
   # one agent set at a time or side by side, to the routes' end or for every step.
@@ -123,6 +124,21 @@ def done(name: str, out: Path) -> Path | None:
     if (folder / file).is_file():
       return folder / file
   return None
+
+
+def _run(cmd: list[str], limit: float):
+  """The part's exit status, or "timeout" once it has run ``limit`` seconds: then its whole
+  process group is killed, the processes it started included."""
+  proc = subprocess.Popen(cmd, env=os.environ, start_new_session=True)
+  try:
+    return proc.wait(timeout=limit)
+  except subprocess.TimeoutExpired:
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    return "timeout"
+  except BaseException:  # a user's Ctrl-C stops the part with the plan
+    os.killpg(proc.pid, signal.SIGKILL)
+    raise
 
 
 def main(argv=None) -> int:
@@ -166,10 +182,7 @@ def main(argv=None) -> int:
       continue
     limit = 1.5 * estimate if left is None else min(1.5 * estimate, left)
     out.mkdir(parents=True, exist_ok=True)
-    try:
-      rc = subprocess.run(cmd, timeout=limit, env=os.environ).returncode
-    except subprocess.TimeoutExpired:
-      rc = "timeout"
+    rc = _run(cmd, limit)
     if rc == 0 and partial.is_file():
       partial.rename(out / file)
     else:

@@ -94,11 +94,11 @@ def _train(
   env = envs.make(config.env, env_keys)
   eval_env = envs.make(config.env, env_keys, held_out=True)
   val_env = envs.make(config.env, env_keys, validation=True) if config.val_every else None
+  envs_s = time.perf_counter() - t_envs
   if run_dir.exists():
     shutil.rmtree(run_dir)  # an unfinished attempt: parts restart from scratch
   log(f"part {part.name}: {config.algo}/{config.obs}, seeds {part.seeds}, {run_dir}")
   start = time.perf_counter()
-  envs_s = start - t_envs
   # A part is never resumed (an unfinished attempt restarts), so the loop's stop line gets no
   # "--resume" hint; the lines below say what happens to the part.
   with _TimeLimit(time_limit) as limit:
