@@ -36,7 +36,7 @@ def measure(part_name: str, chunks: int, small: bool) -> dict:
   import jax
   import numpy as np
 
-  import envs  # first: its quiet mjx import (envs/brax_compat.py)
+  import envs
   from eval.bench.common import machine_info
   from eval.table.protocol import PROTOCOLS, make_config, part_named
   from rsdrl.compile_events import compile_seconds
