@@ -101,8 +101,23 @@ def trainer_jobs(trainer, state, config) -> dict[str, Callable]:
   return jobs
 
 
+def chunk_job(trainer, key) -> dict[str, Callable]:
+  """The trainer's chunk for the state ``trainer.init(key)`` returns, from its shapes and
+  shardings alone, as a ``CompileAhead`` job: started before the init, it traces and compiles
+  the first chunk while the init compiles and runs (a restored state has the same shapes)."""
+  shapes = jax.eval_shape(trainer.init, key)
+  s = jax.tree.map(
+    lambda x, sharding: jax.ShapeDtypeStruct(
+      x.shape, x.dtype, sharding=sharding, weak_type=x.weak_type
+    ),
+    shapes,
+    trainer.shardings,
+  )
+  return {"chunk": lambda: _compile(trainer.chunk, s)}
+
+
 def _compile(jitted, *args) -> None:
   jitted.lower(*args).compile()
 
 
-__all__ = ["CompileAhead", "abstract", "by_default", "trainer_jobs"]
+__all__ = ["CompileAhead", "abstract", "by_default", "chunk_job", "trainer_jobs"]

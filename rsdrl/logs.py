@@ -97,6 +97,20 @@ class _NoWriter:
     pass
 
 
+def sums_to_json(tree):
+  """A chunk's sums as JSON (a checkpoint of a stop inside an epoch keeps them)."""
+  return jax.tree.map(lambda x: np.asarray(x).tolist(), tree)
+
+
+def sums_from_json(tree):
+  """Inverse of ``sums_to_json``: float32 values, the iteration count an int."""
+  out = jax.tree.map(
+    lambda x: np.asarray(x, np.float32), tree, is_leaf=lambda x: isinstance(x, list)
+  )
+  out["learned"] = np.asarray(tree["learned"], np.int32)
+  return out
+
+
 def cache_size(fn):
   """Compiled executables of a jitted function (1: no recompiles). A private jax API: None where
   it is absent (tests that rely on it skip loudly)."""

@@ -31,7 +31,15 @@ from rsdrl import val_best as val_best_lib
 from rsdrl.checkpoint import RunError
 from rsdrl.compile_events import compile_seconds
 from rsdrl.config import Config
-from rsdrl.logs import Throughput, check_finite, eval_record, open_logs, train_record
+from rsdrl.logs import (
+  Throughput,
+  check_finite,
+  eval_record,
+  open_logs,
+  sums_from_json,
+  sums_to_json,
+  train_record,
+)
 from rsdrl.preflight import (
   check_episode_budget,
   check_val_env,
@@ -64,18 +72,26 @@ def run(
   validation-best agent (``RUN/val_best/``, beside each checkpoint). ``resume_hint`` ends the
   line logged when a SIGINT / SIGTERM stops the run (``perf["stopped_by"]`` names it).
   ``on_record(env_steps, record)`` is called with each record written to ``metrics.jsonl``.
-  ``compile_ahead``: compile the evaluation and validation programs, then ``ahead_jobs``
-  ({name: callable}), in threads while the chunks after the first run (``rsdrl.ahead``; by
-  default off a CPU); ``perf["compiled_ahead"]`` says how long they took, how long the first
-  evaluation waited for them and what it still compiled; the result's ``"ahead"`` is the jobs'
-  ``CompileAhead`` (``wait(name)``, ``results``), None without."""
+  ``compile_ahead`` (``rsdrl.ahead``; by default off a CPU): compile the first chunk in a thread
+  while the init runs (``perf["chunk_compiled_ahead"]``), then the evaluation and validation
+  programs and ``ahead_jobs`` ({name: callable}) while the later chunks run
+  (``perf["compiled_ahead"]``: their seconds, the first evaluation's wait and what it still
+  compiled); the result's ``"ahead"`` is the latter's ``CompileAhead``, None without."""
   run_dir = Path(run_dir)
   if not config.resolved:
     config = presets.resolve(config)
   t0 = time.perf_counter()
   trainer, meta = _setup(config, env, run_dir, resume, log, eval_env, val_env)
   t1 = time.perf_counter()
+  ahead = ahead_lib.by_default() if compile_ahead is None else compile_ahead
+  chunk_ahead = None
+  if ahead:  # the first chunk, from the state's shapes, while the init compiles and runs
+    chunk_ahead = ahead_lib.CompileAhead(
+      ahead_lib.chunk_job(trainer, jax.random.PRNGKey(config.seed)), log
+    )
+    chunk_ahead.start_once()
   training = _Run(config, run_dir, trainer, log, log_debug, resume_hint, on_record)
+  training.chunk_ahead = chunk_ahead
   jax.block_until_ready(training.state)
   setup_s = {"trainer": round(t1 - t0, 3), "init": round(time.perf_counter() - t1, 3)}
   meta = training.restore(meta, resume, env)
@@ -94,13 +110,14 @@ def run(
     }
   if training.primary:  # after the resume checks: a refused resume leaves the folder as it was
     (run_dir / "config.json").write_text(json.dumps(config.to_dict(), indent=2))
-  if ahead_lib.by_default() if compile_ahead is None else compile_ahead:
+  if ahead:
     jobs = {**ahead_lib.trainer_jobs(trainer, training.state, config), **(ahead_jobs or {})}
     # Two workers: the evaluation and validation programs compile side by side, the first
     # evaluation waiting for both; the later jobs follow as a worker frees.
     training.ahead = ahead_lib.CompileAhead(jobs, log, workers=2)
   perf = training.epochs(start_epoch, meta, resume).perf(trainer, training.stopped_by)
   perf["compiled_ahead"], perf["setup_s"] = training.ahead_report, setup_s
+  perf["chunk_compiled_ahead"] = training.chunk_ahead_report
   if training.primary:
     (run_dir / "perf.json").write_text(json.dumps(perf, indent=2))
   return {
@@ -175,12 +192,12 @@ class _Run:
     self.record: dict = {}
     self.stopped_by = None
     self.ahead, self.ahead_report = None, None  # programs compiled ahead (``rsdrl.ahead``)
+    self.chunk_ahead, self.chunk_ahead_report = None, None  # the first chunk, beside the init
 
   def save(self, epoch: int, extra=None) -> int:
     """A checkpoint of the state, and the validation-best agents beside it; returns its step."""
-    step = save_checkpoint(
-      self.mngr, self.state, self.config, self.episodes, epoch, self.with_data, self.run_dir, extra
-    )
+    extra = {"episodes": self.episodes, "epoch": epoch, **(extra or {})}
+    step = checkpoint.save(self.mngr, self.state, self.config, extra, self.with_data, self.run_dir)
     if self.val_best is not None:
       agents = self.val_best.agents(self.state.seeds.agent)
       val_best_lib.save_val_best(self.run_dir, step, agents, self.val_best.meta(self.config))
@@ -221,7 +238,7 @@ class _Run:
       self.eval_key, _ = jax.random.split(self.eval_key)  # the evaluations before the resume point
     self.progress = self._progress_bar(start_epoch)
     # Sums of the chunks of a partly done epoch (a stop inside an epoch saves them).
-    partial = [_from_json(c) for c in (meta or {}).get("partial_chunks", [])]
+    partial = [sums_from_json(c) for c in (meta or {}).get("partial_chunks", [])]
     self.throughput = Throughput()
     self.episodes = int(np.sum(jax.device_get(self.state.seeds.episodes)))
     try:
@@ -264,7 +281,7 @@ class _Run:
     if len(chunks) < self.chunks_per_epoch:
       # Stopped inside an epoch: save the state and the epoch's sums so far, log nothing.
       check_finite({}, self.state.seeds.agent, env_steps, self.last_saved)
-      self.last_saved = self.save(epoch_i, {"partial_chunks": [_to_json(c) for c in chunks]})
+      self.last_saved = self.save(epoch_i, {"partial_chunks": [sums_to_json(c) for c in chunks]})
       self._stopped(stop, env_steps)
       return True
     per_seed_episodes = self._train_record(chunks, dt, resumed_chunks, env_steps)
@@ -292,6 +309,8 @@ class _Run:
     while len(chunks) < self.chunks_per_epoch and stop.agreed() is None:
       t_chunk = time.perf_counter()
       first = self.throughput.compile_s is None  # its compile's stages go to perf.json
+      if first and self.chunk_ahead is not None:  # a call during its compile would compile again
+        self.chunk_ahead_report = self.chunk_ahead.wait_timed("chunk")
       with compile_seconds() if first else nullcontext() as stages:
         self.state, sums = self.trainer.chunk(self.state)
         sums = jax.device_get(sums)
@@ -382,21 +401,3 @@ class _Run:
       f"\n{self.stopped_by}: saved a checkpoint at env step {env_steps} in "
       f"{self.run_dir}{self.resume_hint}"
     )
-
-
-def save_checkpoint(mngr, state, config, episodes, epoch, with_data, run_dir, extra=None) -> int:
-  extra = {"episodes": episodes, "epoch": epoch, **(extra or {})}
-  return checkpoint.save(mngr, state, config, extra, with_data, run_dir)
-
-
-def _to_json(tree):
-  return jax.tree.map(lambda x: np.asarray(x).tolist(), tree)
-
-
-def _from_json(tree):
-  """Inverse of ``_to_json`` for chunk sums: float32 values, the iteration count an int."""
-  out = jax.tree.map(
-    lambda x: np.asarray(x, np.float32), tree, is_leaf=lambda x: isinstance(x, list)
-  )
-  out["learned"] = np.asarray(tree["learned"], np.int32)
-  return out

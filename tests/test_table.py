@@ -224,6 +224,12 @@ def test_small_table_end_to_end(tmp_path):
   assert set(ahead["seconds"]) == {"validate"} and ahead["seconds"]["validate"] > 0
   assert ahead["waited_s"] >= 0
   assert sum(ahead["first_call_compile_s"].values()) < 1.0, ahead
+  # The first chunk was compiled from the state's shapes beside the init: the chunk ran the
+  # thread's program (one trace, one executable) and compiled nothing itself.
+  perf = trained["perf"]
+  assert perf["chunk_compiled_ahead"]["seconds"]["chunk"] > 0
+  assert perf["chunk_traces"] == 1 and perf["chunk_executables"] == 1
+  assert sum(perf["first_chunk_compile_s"].values()) < 1.0, perf["first_chunk_compile_s"]
   # The validations during training (the held-out curve runs the same code, with another env
   # and a key per evaluation; off here, to save its compile): the mean over the seeds, and each
   # seed's own value.

@@ -20,6 +20,9 @@ import time
 # name: the XLA flags added to the environment's XLA_FLAGS.
 CASES = {
   "default": "",
+  # The default flags, the first chunk compiled in a thread while the init compiles and runs
+  # (what ``rsdrl.loop.run`` does off a CPU).
+  "beside_init": "",
   # Level 1: every candidate kernel of a GEMM / conv still timed, without the buffers'
   # initialisation and the correctness check (the default is 4); level 0: no autotuning.
   "autotune_1": "--xla_gpu_autotune_level=1",
@@ -30,15 +33,17 @@ CASES = {
 _MARK = "compile-bench: "  # the child's result line on stdout
 
 
-def measure(part_name: str, chunks: int, small: bool) -> dict:
+def measure(part_name: str, chunks: int, small: bool, beside_init: bool) -> dict:
   """One process's reading: the setup's and the first chunk's seconds, then ``chunks`` steady
-  chunks (every iteration with its updates)."""
+  chunks (every iteration with its updates). ``beside_init``: the first chunk compiles in a
+  thread during the init, and the first chunk waits for it."""
   import jax
   import numpy as np
 
   import envs
   from eval.bench.common import machine_info
   from eval.table.protocol import PROTOCOLS, make_config, part_named
+  from rsdrl import ahead
   from rsdrl.compile_events import compile_seconds
   from rsdrl.logs import cache_size
   from rsdrl.trainer import make_train
@@ -51,8 +56,13 @@ def measure(part_name: str, chunks: int, small: bool) -> dict:
   t1 = time.perf_counter()
   trainer = make_train(config, env)
   t2 = time.perf_counter()
-  state = jax.block_until_ready(trainer.init(jax.random.PRNGKey(config.seed)))
+  key = jax.random.PRNGKey(config.seed)
+  if beside_init:
+    chunk_ahead = ahead.CompileAhead(ahead.chunk_job(trainer, key))
+    chunk_ahead.start_once()
+  state = jax.block_until_ready(trainer.init(key))
   t3 = time.perf_counter()
+  waited = chunk_ahead.wait_timed("chunk") if beside_init else None
   with compile_seconds() as stages:
     state, sums = trainer.chunk(state)
     jax.device_get(sums)
@@ -77,6 +87,8 @@ def measure(part_name: str, chunks: int, small: bool) -> dict:
     "init_s": t3 - t2,
     "first_chunk_s": t4 - t3,
     "first_chunk_compile_s": {k: round(v, 3) for k, v in stages.items()},
+    # beside_init: the thread's seconds, and the first chunk's wait for it (in first_chunk_s)
+    "chunk_compiled_ahead": waited,
     "steady_chunks": len(steady),
     "steady_chunk_s": float(np.median(steady)),
     # Each iteration of a chunk: one env step of every env, then its updates.
@@ -97,6 +109,7 @@ def _child(case: str, args) -> dict:
   flags = " ".join(f for f in (os.environ.get("XLA_FLAGS", ""), CASES[case]) if f)
   cmd = [sys.executable, "-m", "eval.bench.compile", "--child", "--part", args.part]
   cmd += ["--chunks", str(args.chunks)] + (["--small"] if args.small else [])
+  cmd += ["--beside-init"] if case == "beside_init" else []
   start = time.perf_counter()
   try:
     done = subprocess.run(
@@ -128,10 +141,11 @@ def main(argv=None) -> int:
   p.add_argument("--case-timeout", type=float, default=300.0, help="seconds per case")
   p.add_argument("--small", action="store_true", help="the small protocol's part (CPU check)")
   p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+  p.add_argument("--beside-init", action="store_true", help=argparse.SUPPRESS)
   p.add_argument("--out", help="the JSON to write (not with --child)")
   args = p.parse_args(argv)
   if args.child:
-    result = measure(args.part, args.chunks, args.small)
+    result = measure(args.part, args.chunks, args.small, args.beside_init)
     print(_MARK + json.dumps(result), flush=True)
     return 0
   from eval import provenance

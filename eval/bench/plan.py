@@ -99,12 +99,14 @@ PARTS = {
     ["--algos", "sac", "ddpg"],
     420,
   ),
-  # The seconds before a part's steady loop per set of XLA flags (eval/bench/compile.py): the
-  # Table I part's setup, its first chunk's trace / lowering / XLA compile, then its steady chunks.
+  # The seconds before a part's steady loop per set of XLA flags (eval/bench/compile.py), and
+  # with the first chunk compiled beside the init: the Table I part's setup, its first chunk's
+  # trace / lowering / XLA compile, then its steady chunks.
   "compile": (
     "bench_gpu_compile.json",
     "eval.bench.compile",
-    ["--part", "sac-fusion.s0", "--chunks", "20"],
+    ["--part", "sac-fusion.s0", "--chunks", "20"]
+    + ["--cases", "default", "beside_init", "autotune_0", "no_triton_gemm"],
     480,
   ),
   # Scoring a part (eval/bench/scoring.py): a SAC image part's kept agents on both readings,
