@@ -116,8 +116,22 @@ def chunk_job(trainer, key) -> dict[str, Callable]:
   return {"chunk": lambda: _compile(trainer.chunk, s)}
 
 
+def chunk_beside_init(trainer, key, log: Callable = print) -> CompileAhead:
+  """``chunk_job``'s ``CompileAhead``, started: called just before ``trainer.init(key)``."""
+  compiling = CompileAhead(chunk_job(trainer, key), log)
+  compiling.start_once()
+  return compiling
+
+
 def _compile(jitted, *args) -> None:
   jitted.lower(*args).compile()
 
 
-__all__ = ["CompileAhead", "abstract", "by_default", "chunk_job", "trainer_jobs"]
+__all__ = [
+  "CompileAhead",
+  "abstract",
+  "by_default",
+  "chunk_beside_init",
+  "chunk_job",
+  "trainer_jobs",
+]

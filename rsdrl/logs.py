@@ -6,6 +6,7 @@ from __future__ import annotations
 import socket
 import time
 from collections.abc import Callable
+from contextlib import contextmanager
 from pathlib import Path
 
 import jax
@@ -127,6 +128,7 @@ class Throughput:
     self.t_steady, self.steady_env, self.steady_grad, self.compile_s = 0.0, 0, 0, None
     self.total_env, self.total_grad = 0, 0
     self.first_chunk_stages = {}  # the compile stages' seconds of the first chunk
+    self.between_chunks = {}  # {what: seconds} of the loop's work between chunks (``timed``)
 
   def add(self, seconds: float, env: int, grad: int, stages: dict | None = None) -> None:
     """One chunk of ``env`` env steps and ``grad`` gradient steps that took ``seconds``; the
@@ -140,6 +142,16 @@ class Throughput:
         self.steady_grad + grad,
       )
     self.total_env, self.total_grad = self.total_env + env, self.total_grad + grad
+
+  @contextmanager
+  def timed(self, what: str):
+    """Adds the block's seconds to ``what``'s in ``perf["between_chunks_s"]``."""
+    start = time.perf_counter()
+    try:
+      yield
+    finally:
+      spent = time.perf_counter() - start
+      self.between_chunks[what] = self.between_chunks.get(what, 0.0) + spent
 
   def perf(self, trainer, stopped_by) -> dict:
     """The run's throughput, the sizes it ran at and where it ran (``perf.json``)."""
@@ -158,6 +170,9 @@ class Throughput:
       "first_chunk_s": self.compile_s,
       "first_chunk_compile_s": {k: round(v, 3) for k, v in self.first_chunk_stages.items()},
       "wall_s": wall,
+      # The loop's work between chunks: the records (with the finite checks and the logs), the
+      # evaluations, validations and checkpoints (the rest of wall_s is the chunks').
+      "between_chunks_s": {k: round(v, 3) for k, v in sorted(self.between_chunks.items())},
       "env_steps": total_env,
       "grad_steps": total_grad,
       "num_envs": sizes.num_envs,

@@ -43,6 +43,7 @@ from rsdrl.logs import (
 from rsdrl.preflight import (
   check_episode_budget,
   check_val_env,
+  no_update_warning,
   prepare_run_dir,
   split_warnings,
   write_probe,
@@ -84,12 +85,8 @@ def run(
   trainer, meta = _setup(config, env, run_dir, resume, log, eval_env, val_env)
   t1 = time.perf_counter()
   ahead = ahead_lib.by_default() if compile_ahead is None else compile_ahead
-  chunk_ahead = None
-  if ahead:  # the first chunk, from the state's shapes, while the init compiles and runs
-    chunk_ahead = ahead_lib.CompileAhead(
-      ahead_lib.chunk_job(trainer, jax.random.PRNGKey(config.seed)), log
-    )
-    chunk_ahead.start_once()
+  key = jax.random.PRNGKey(config.seed)
+  chunk_ahead = ahead_lib.chunk_beside_init(trainer, key, log) if ahead else None
   training = _Run(config, run_dir, trainer, log, log_debug, resume_hint, on_record)
   training.chunk_ahead = chunk_ahead
   jax.block_until_ready(training.state)
@@ -157,14 +154,8 @@ def _setup(config: Config, env, run_dir: Path, resume: bool, log: Callable, eval
     if isinstance(e, MemoryError):
       raise
     raise RunError(str(e)) from None
-  sizes = trainer.sizes
-  if sizes.random_iters >= sizes.num_epochs * sizes.steps_per_epoch:
-    log(
-      f"warning: the budget ({sizes.num_epochs * sizes.steps_per_epoch * sizes.num_envs:,} env "
-      f"steps in whole epochs) ends within the random steps before learning_starts "
-      f"({config.learning_starts:,}): the run makes no gradient step (raise --steps, or "
-      "--set learning_starts=N)"
-    )
+  if warning := no_update_warning(config, trainer.sizes):
+    log(f"warning: {warning}")
   return trainer, meta
 
 
@@ -197,7 +188,10 @@ class _Run:
   def save(self, epoch: int, extra=None) -> int:
     """A checkpoint of the state, and the validation-best agents beside it; returns its step."""
     extra = {"episodes": self.episodes, "epoch": epoch, **(extra or {})}
-    step = checkpoint.save(self.mngr, self.state, self.config, extra, self.with_data, self.run_dir)
+    with self.throughput.timed("checkpoint"):
+      step = checkpoint.save(
+        self.mngr, self.state, self.config, extra, self.with_data, self.run_dir
+      )
     if self.val_best is not None:
       agents = self.val_best.agents(self.state.seeds.agent)
       val_best_lib.save_val_best(self.run_dir, step, agents, self.val_best.meta(self.config))
@@ -252,7 +246,8 @@ class _Run:
         self.progress.close()
       self.jsonl.close()
       self.writer.close()
-      self.mngr.close()
+      with self.throughput.timed("checkpoint"):  # waits for the last save to be written
+        self.mngr.close()
     return self.throughput
 
   def _progress_bar(self, start_epoch: int):
@@ -284,11 +279,13 @@ class _Run:
       self.last_saved = self.save(epoch_i, {"partial_chunks": [sums_to_json(c) for c in chunks]})
       self._stopped(stop, env_steps)
       return True
-    per_seed_episodes = self._train_record(chunks, dt, resumed_chunks, env_steps)
+    with self.throughput.timed("records"):
+      per_seed_episodes = self._train_record(chunks, dt, resumed_chunks, env_steps)
     enough = bool(config.total_episodes) and per_seed_episodes.min() >= config.total_episodes
     last = epoch_i + 1 == self.sizes.num_epochs or enough
     self._evaluate(epoch_i, last, env_steps)
-    self._write(epoch_i, env_steps)
+    with self.throughput.timed("records"):
+      self._write(epoch_i, env_steps)
     every = config.checkpoint_every and (epoch_i + 1) % config.checkpoint_every == 0
     stopping = stop.agreed() is not None
     if stopping or last or every:
@@ -365,9 +362,11 @@ class _Run:
     with compile_seconds() if first else nullcontext({}) as compiled:
       if due_eval:
         self.eval_key, k = jax.random.split(self.eval_key)
-        record.update(eval_record(jax.device_get(self.trainer.evaluate(self.state, k))))
+        with self.throughput.timed("evaluate"):
+          record.update(eval_record(jax.device_get(self.trainer.evaluate(self.state, k))))
       if due_val:
-        validated = jax.device_get(self.trainer.validate(self.state))
+        with self.throughput.timed("validate"):
+          validated = jax.device_get(self.trainer.validate(self.state))
         self.val_best.update(validated, self.state.seeds.agent, env_steps)
         record.update(eval_record(validated, "val"))
     if first:

@@ -62,6 +62,18 @@ def split_warnings(config: Config, env, val_env=None) -> list[str]:
   return out
 
 
+def no_update_warning(config: Config, sizes) -> str | None:
+  """Why a run of these ``sizes`` (the trainer's) makes no gradient step, or None."""
+  if sizes.random_iters < sizes.num_epochs * sizes.steps_per_epoch:
+    return None
+  return (
+    f"the budget ({sizes.num_epochs * sizes.steps_per_epoch * sizes.num_envs:,} env steps in "
+    f"whole epochs) ends within the random steps before learning_starts "
+    f"({config.learning_starts:,}): the run makes no gradient step (raise --steps, or "
+    "--set learning_starts=N)"
+  )
+
+
 def prepare_run_dir(run_dir: Path, resume: bool, lock: bool = False) -> dict | None:
   """Checks the folder before anything is compiled; returns the checkpoint meta to resume
   from (None: start fresh). Raises RunError with a one-line message. A folder another trainer

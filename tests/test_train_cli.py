@@ -163,6 +163,12 @@ def test_short_run_outputs_resume_and_refusals(tmp_path, capsys, caplog):
   # The first chunk's trace (never cached across processes) lies inside that chunk's seconds.
   assert 0 < perf["first_chunk_compile_s"]["jaxpr_trace_duration"] <= perf["first_chunk_s"]
   assert perf["setup_s"]["trainer"] > 0 and perf["setup_s"]["init"] > 0
+  # The loop's time between chunks, by what it did (the first evaluation compiles here), apart
+  # from the chunks' time in the loop's wall time.
+  between = perf["between_chunks_s"]
+  assert set(between) == {"records", "evaluate", "validate", "checkpoint"}
+  assert min(between.values()) > 0
+  assert perf["first_chunk_s"] + sum(between.values()) < perf["wall_s"]
 
   # Resume (config from the checkpoint, new budget) continues at the saved step.
   before, _ = val_best_lib.read_val_best(run)

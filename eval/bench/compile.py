@@ -57,12 +57,10 @@ def measure(part_name: str, chunks: int, small: bool, beside_init: bool) -> dict
   trainer = make_train(config, env)
   t2 = time.perf_counter()
   key = jax.random.PRNGKey(config.seed)
-  if beside_init:
-    chunk_ahead = ahead.CompileAhead(ahead.chunk_job(trainer, key))
-    chunk_ahead.start_once()
+  chunk_ahead = ahead.chunk_beside_init(trainer, key) if beside_init else None
   state = jax.block_until_ready(trainer.init(key))
   t3 = time.perf_counter()
-  waited = chunk_ahead.wait_timed("chunk") if beside_init else None
+  waited = None if chunk_ahead is None else chunk_ahead.wait_timed("chunk")
   with compile_seconds() as stages:
     state, sums = trainer.chunk(state)
     jax.device_get(sums)
