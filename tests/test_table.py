@@ -212,12 +212,12 @@ def test_small_table_end_to_end(tmp_path):
   assert part["seeds"] == [0, 1] and len(part["eval"]) == 2
   assert part["config"]["env_overrides"]["sensor"] == "route"
   assert part["curve"], "no reward curve rows"
-  # The scoring's program was compiled in a thread while the seeds trained: the scoring itself
-  # traced and compiled none of it (about 10 s of tracing and compiles here without; what is
-  # left is the eager ops and shape evaluations of building the route sets and agents).
+  # The scoring's program was compiled in a thread while the seeds trained: the scoring ran
+  # that executable, lowering only eager ops (its rollout, ``jit(run)``, lowered without).
   trained = part["trained"]
   assert trained["scoring_compiled_ahead"]["ok"] and trained["scoring_compiled_ahead"]["seconds"]
-  assert sum(trained["eval_compile_s"].values()) < 2.0, trained["eval_compile_s"]
+  assert "jit(run)" not in trained["eval_lowered"], trained["eval_lowered"]
+  assert trained["eval_lowered"] and all(n.startswith("jit(") for n in trained["eval_lowered"])
   # So was the training's validation program (once the first chunk had run), which its first
   # validation waited for and then ran without a compile.
   ahead = trained["perf"]["compiled_ahead"]
@@ -229,7 +229,7 @@ def test_small_table_end_to_end(tmp_path):
   perf = trained["perf"]
   assert perf["chunk_compiled_ahead"]["seconds"]["chunk"] > 0
   assert perf["chunk_traces"] == 1 and perf["chunk_executables"] == 1
-  assert sum(perf["first_chunk_compile_s"].values()) < 1.0, perf["first_chunk_compile_s"]
+  assert perf["first_chunk_compile_s"] == {}
   # The validations during training (the held-out curve runs the same code, with another env
   # and a key per evaluation; off here, to save its compile): the mean over the seeds, and each
   # seed's own value.

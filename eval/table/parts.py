@@ -207,7 +207,8 @@ def run_part(
   route_envs = None if ahead is None else ahead.results.get("scoring")
   waited = time.perf_counter() - start
   agents = keep_agents(run_dir, config, out, part)
-  with compile_seconds() as compile_s:
+  lowered: list = []
+  with compile_seconds(lowered) as compile_s:
     readings = _score(agents, config, protocol, route_envs)
   payload = {
     "part": part.name,
@@ -232,6 +233,7 @@ def run_part(
       # The compile stages' seconds inside eval_s, and the scoring's compile beside the
       # training (its seconds, and how long the scoring waited for it at the end).
       "eval_compile_s": {k: round(v, 3) for k, v in compile_s.items()},
+      "eval_lowered": sorted(set(lowered)),  # the programs the scoring lowered (eager ops too)
       "scoring_compiled_ahead": None
       if ahead is None
       else {
