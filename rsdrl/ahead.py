@@ -1,7 +1,8 @@
-"""Programs compiled ahead, in threads: while the device trains, the host's other cores trace
-and compile the programs the run needs later (its evaluations, validations, a part's scoring),
-so that the training does not wait for them. jit keeps what ``lower(...).compile()`` built, so
-the later call with arguments of the same shapes, dtypes and shardings runs it at once."""
+"""Programs compiled ahead, in threads: a fresh run's first chunk while its init compiles and
+runs, and while the device trains, the programs the run needs later (its evaluations,
+validations, a part's scoring), so that the training does not wait for them. jit keeps what
+``lower(...).compile()`` built, so the later call with arguments of the same shapes, dtypes,
+weak types and shardings runs it at once."""
 
 from __future__ import annotations
 
@@ -35,9 +36,9 @@ def abstract(tree):
 
 class CompileAhead:
   """Runs ``jobs`` ({name: callable}), taken in order by ``workers`` daemon threads, once
-  ``start_once()`` is called (the loop calls it once its first chunk has run, so that their
-  tracing does not hold the Python lock the first chunk's trace needs; XLA's compile releases
-  it, so two workers compile side by side). ``wait(*names)`` waits for those jobs (all by
+  ``start_once()`` is called (the loop starts the later programs' jobs once its first chunk has
+  run, so that their tracing does not hold the Python lock the first chunk's trace needs; XLA's
+  compile releases it, so two workers compile side by side). ``wait(*names)`` waits for those jobs (all by
   default) and returns {name: seconds}, None for a job that failed (logged as a warning: its
   program then compiles when first called, as without this). ``results`` holds each job's
   return value; ``started`` whether the workers have started."""
@@ -104,7 +105,7 @@ def trainer_jobs(trainer, state, config) -> dict[str, Callable]:
 def chunk_job(trainer, key) -> dict[str, Callable]:
   """The trainer's chunk for the state ``trainer.init(key)`` returns, from its shapes and
   shardings alone, as a ``CompileAhead`` job: started before the init, it traces and compiles
-  the first chunk while the init compiles and runs (a restored state has the same shapes)."""
+  the first chunk while the init compiles and runs."""
   shapes = jax.eval_shape(trainer.init, key)
   s = jax.tree.map(
     lambda x, sharding: jax.ShapeDtypeStruct(

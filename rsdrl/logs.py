@@ -171,7 +171,8 @@ class Throughput:
       "first_chunk_compile_s": {k: round(v, 3) for k, v in self.first_chunk_stages.items()},
       "wall_s": wall,
       # The loop's work between chunks: the records (with the finite checks and the logs), the
-      # evaluations, validations and checkpoints (the rest of wall_s is the chunks').
+      # evaluations, validations and checkpoints; the rest of wall_s is the chunks' and the first
+      # evaluation's wait for its programs compiled ahead (``compiled_ahead["waited_s"]``).
       "between_chunks_s": {k: round(v, 3) for k, v in sorted(self.between_chunks.items())},
       "env_steps": total_env,
       "grad_steps": total_grad,

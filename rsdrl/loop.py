@@ -73,9 +73,9 @@ def run(
   validation-best agent (``RUN/val_best/``, beside each checkpoint). ``resume_hint`` ends the
   line logged when a SIGINT / SIGTERM stops the run (``perf["stopped_by"]`` names it).
   ``on_record(env_steps, record)`` is called with each record written to ``metrics.jsonl``.
-  ``compile_ahead`` (``rsdrl.ahead``; by default off a CPU): compile the first chunk in a thread
-  while the init runs (``perf["chunk_compiled_ahead"]``), then the evaluation and validation
-  programs and ``ahead_jobs`` ({name: callable}) while the later chunks run
+  ``compile_ahead`` (``rsdrl.ahead``; by default off a CPU): compile a fresh run's first chunk in
+  a thread while the init runs (``perf["chunk_compiled_ahead"]``), then the evaluation and
+  validation programs and ``ahead_jobs`` ({name: callable}) while the later chunks run
   (``perf["compiled_ahead"]``: their seconds, the first evaluation's wait and what it still
   compiled); the result's ``"ahead"`` is the latter's ``CompileAhead``, None without."""
   run_dir = Path(run_dir)
@@ -85,8 +85,9 @@ def run(
   trainer, meta = _setup(config, env, run_dir, resume, log, eval_env, val_env)
   t1 = time.perf_counter()
   ahead = ahead_lib.by_default() if compile_ahead is None else compile_ahead
-  key = jax.random.PRNGKey(config.seed)
-  chunk_ahead = ahead_lib.chunk_beside_init(trainer, key, log) if ahead else None
+  # A fresh run's first chunk (a resumed run may end before its first: finished, or refused).
+  key, fresh = jax.random.PRNGKey(config.seed), ahead and meta is None
+  chunk_ahead = ahead_lib.chunk_beside_init(trainer, key, log) if fresh else None
   training = _Run(config, run_dir, trainer, log, log_debug, resume_hint, on_record)
   training.chunk_ahead = chunk_ahead
   jax.block_until_ready(training.state)
@@ -165,12 +166,8 @@ class _Run:
 
   def __init__(self, config, run_dir, trainer, log, log_debug, resume_hint, on_record):
     self.config, self.run_dir, self.trainer, self.sizes = config, run_dir, trainer, trainer.sizes
-    self.log, self.log_debug, self.resume_hint, self.on_record = (
-      log,
-      log_debug,
-      resume_hint,
-      on_record,
-    )
+    self.log, self.log_debug = log, log_debug
+    self.resume_hint, self.on_record = resume_hint, on_record
     self.primary = jax.process_index() == 0
     self.with_data = checkpoint.saves_data(config, self.sizes.replay_bytes)
     self.mngr = checkpoint.manager(run_dir)
@@ -183,6 +180,7 @@ class _Run:
     self.record: dict = {}
     self.stopped_by = None
     self.ahead, self.ahead_report = None, None  # programs compiled ahead (``rsdrl.ahead``)
+    self.throughput = Throughput()  # replaced as the epochs start
     self.chunk_ahead, self.chunk_ahead_report = None, None  # the first chunk, beside the init
 
   def save(self, epoch: int, extra=None) -> int:
@@ -192,9 +190,9 @@ class _Run:
       step = checkpoint.save(
         self.mngr, self.state, self.config, extra, self.with_data, self.run_dir
       )
-    if self.val_best is not None:
-      agents = self.val_best.agents(self.state.seeds.agent)
-      val_best_lib.save_val_best(self.run_dir, step, agents, self.val_best.meta(self.config))
+      if self.val_best is not None:
+        agents = self.val_best.agents(self.state.seeds.agent)
+        val_best_lib.save_val_best(self.run_dir, step, agents, self.val_best.meta(self.config))
     return step
 
   def restore(self, meta: dict | None, resume: bool, env) -> dict | None:
@@ -367,7 +365,7 @@ class _Run:
       if due_val:
         with self.throughput.timed("validate"):
           validated = jax.device_get(self.trainer.validate(self.state))
-        self.val_best.update(validated, self.state.seeds.agent, env_steps)
+          self.val_best.update(validated, self.state.seeds.agent, env_steps)
         record.update(eval_record(validated, "val"))
     if first:
       report["first_call_compile_s"] = {k: round(v, 3) for k, v in compiled.items()}

@@ -36,9 +36,14 @@ def test_a_program_compiled_ahead_runs_without_a_compile_and_a_failed_job_is_onl
   seconds = compiling.wait()
   assert seconds["broken"] is None and seconds["f"] > 0 and compiling.results["f"] == "compiled"
   assert len(logs) == 1 and "warning: compiling broken ahead failed" in logs[0]
-  with compile_seconds() as compiled:
+  lowered = []
+  with compile_seconds(lowered) as compiled:
     out = f(x, key)
-  assert compiled == {}  # traced, lowered and compiled by the thread
+  assert compiled == {} and lowered == []  # traced, lowered and compiled by the thread
+  fresh = jax.jit(lambda x: x * 2.0)
+  with compile_seconds(lowered):
+    fresh(x)
+  assert lowered == ["jit(<lambda>)"]  # what compile_seconds(lowered) names
   np.testing.assert_allclose(
     out, np.tanh(np.full((5, 5), 3.0)) + np.asarray(jax.random.normal(key, (5,))), rtol=1e-6
   )

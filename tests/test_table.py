@@ -217,7 +217,6 @@ def test_small_table_end_to_end(tmp_path):
   trained = part["trained"]
   assert trained["scoring_compiled_ahead"]["ok"] and trained["scoring_compiled_ahead"]["seconds"]
   assert "jit(run)" not in trained["eval_lowered"], trained["eval_lowered"]
-  assert trained["eval_lowered"] and all(n.startswith("jit(") for n in trained["eval_lowered"])
   # So was the training's validation program (once the first chunk had run), which its first
   # validation waited for and then ran without a compile.
   ahead = trained["perf"]["compiled_ahead"]

@@ -319,9 +319,15 @@ class Interrupt:
 
 def test_sigterm_mid_epoch_saves_and_resume_is_exact(tmp_path, probe, monkeypatch):
   """A stop takes effect within a chunk (not an epoch); resuming gives the same metrics.jsonl
-  as a run that was never stopped, because env state, buffer and partial sums are saved."""
+  as a run that was never stopped, because env state, buffer and partial sums are saved. The
+  run never stopped compiles ahead (its first chunk beside the init, its evaluations in
+  threads): the same values."""
   config = small_config(checkpoint_every=100, checkpoint_buffer=True)
-  rsdrl.loop.run(config, probe("sensor"), tmp_path / "whole", log=lambda *_: None)
+  whole = rsdrl.loop.run(
+    config, probe("sensor"), tmp_path / "whole", log=lambda *_: None, compile_ahead=True
+  )["perf"]
+  assert whole["chunk_compiled_ahead"]["seconds"]["chunk"] > 0
+  assert whole["first_chunk_compile_s"] == {} and whole["chunk_traces"] == 1
   handler_before = signal.getsignal(signal.SIGTERM)
   Interrupt(monkeypatch, at=10)  # epoch 3 of 6, its 2nd of 4 chunks
   result = rsdrl.loop.run(config, probe("sensor"), tmp_path / "run", log=lambda *_: None)
@@ -331,8 +337,11 @@ def test_sigterm_mid_epoch_saves_and_resume_is_exact(tmp_path, probe, monkeypatc
   assert signal.set_wakeup_fd(-1) == -1  # the watchdog's wakeup fd is gone with the run
   assert [r["env_steps"] for r in read_jsonl(tmp_path / "run")] == [160, 320]
   monkeypatch.undo()
-  resumed = rsdrl.loop.run(config, probe("sensor"), tmp_path / "run", resume=True, log=print)
+  resumed = rsdrl.loop.run(
+    config, probe("sensor"), tmp_path / "run", resume=True, log=print, compile_ahead=True
+  )
   assert resumed["env_steps"] == config.total_steps
+  assert resumed["perf"]["chunk_compiled_ahead"] is None  # a resumed run compiles it when due
   assert without_perf(read_jsonl(tmp_path / "run")) == without_perf(read_jsonl(tmp_path / "whole"))
 
 
