@@ -1,5 +1,7 @@
 """End-to-end learning on the probe env (known optimum) and trace counts of the jitted chunk."""
 
+import warnings
+
 import jax
 import jax.extend
 import jax.numpy as jnp
@@ -109,7 +111,9 @@ def test_learns_probe_optimum(algo, tiny_config, probe, optimum):
 
 def test_learning_starts_seeds_and_trace_count(tiny_config, probe):
   """No gradient step before learning_starts; two seeds under vmap; a seed that has finished its
-  episode budget keeps its agent while the other learns on; the epoch traces once."""
+  episode budget keeps its agent while the other learns on; the epoch traces once; the chunk
+  updates every array of the state in place (its donation usable: jax warns of any it cannot
+  alias, e.g. a replay buffer it would copy)."""
   budget = 10**6  # never reached by counting: seed 0 is put past it by hand below
   config = tiny_config(
     algo="ddpg",
@@ -125,9 +129,13 @@ def test_learning_starts_seeds_and_trace_count(tiny_config, probe):
   episodes = jax.device_put(jnp.array([budget, 0], jnp.int32), state.seeds.episodes.sharding)
   state = state.replace(seeds=state.seeds.replace(episodes=episodes))
   grad_steps = []
-  for _ in range(4):
-    state, m = trainer_lib.run_epoch(trainer, state)
-    grad_steps.append(int(m["train/grad_steps_in_epoch"]))  # shared by the seeds
+  with warnings.catch_warnings():
+    warnings.filterwarnings("error", message="Some donated buffers were not usable")
+    for _ in range(4):
+      before = state
+      state, m = trainer_lib.run_epoch(trainer, state)
+      grad_steps.append(int(m["train/grad_steps_in_epoch"]))  # shared by the seeds
+      assert before.seeds.buffer.data.reward.is_deleted()  # donated to the chunk
   assert grad_steps == [0, 5 * 2, 10 * 2, 10 * 2]
   np.testing.assert_array_equal(m["train/grad_steps_kept_in_epoch"], [0, 10 * 2])
   np.testing.assert_array_equal(state.seeds.agent.step, [0, 50])
