@@ -38,10 +38,10 @@ class CompileAhead:
   """Runs ``jobs`` ({name: callable}), taken in order by ``workers`` daemon threads, once
   ``start_once()`` is called (the loop starts the later programs' jobs once its first chunk has
   run, so that their tracing does not hold the Python lock the first chunk's trace needs; XLA's
-  compile releases it, so two workers compile side by side). ``wait(*names)`` waits for those jobs (all by
-  default) and returns {name: seconds}, None for a job that failed (logged as a warning: its
-  program then compiles when first called, as without this). ``results`` holds each job's
-  return value; ``started`` whether the workers have started."""
+  compile releases it, so two workers compile side by side). ``wait(*names)`` waits for those
+  jobs (all by default) and returns {name: seconds}, None for a job that failed (logged as a
+  warning: its program then compiles when first called, as without this). ``results`` holds
+  each job's return value; ``started`` whether the workers have started."""
 
   def __init__(self, jobs: dict[str, Callable], log: Callable = print, workers: int = 1):
     self.jobs, self.log, self.workers = dict(jobs), log, workers
