@@ -155,6 +155,13 @@ class CarTrack(Env):
       env._road_map = track_lib.RoadMap(*road, self._road_map.resolution)
     return env
 
+  def banks_data(self, *others: CarTrack) -> tuple:
+    """The whole layout banks of this env and of ``others`` (this env on other layouts) stacked
+    along a leading axis: under ``jax.vmap``, ``on_routes`` of it drives the banks side by side,
+    each reset drawing from its bank what that env's reset draws."""
+    datas = [e.route_data(np.arange(e.num_layouts)) for e in (self, *others)]
+    return track_lib.stack_route_data(datas)
+
   # ---- brax Env interface -----------------------------------------------------------------
   @property
   def observation_size(self):

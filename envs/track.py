@@ -291,6 +291,24 @@ def pad_road_field(field: jax.Array, size: int) -> jax.Array:
   return jnp.pad(field, ((0, 0), (0, grow), (0, grow), (0, 0)), mode="edge")
 
 
+def common_road_maps(datas: dict) -> dict:
+  """Route sets of ``CarTrack.route_data`` ({name: data}) with their road maps grown to the
+  largest (``pad_road_field``), so that one compiled rollout drives them all."""
+  fields = [d[1][0] for d in datas.values() if d is not None and d[1] is not None]
+  if not fields:
+    return datas
+  size = max(f.shape[1] for f in fields)
+  grow = lambda d: (d[0], (pad_road_field(d[1][0], size), d[1][1]))  # noqa: E731
+  return {n: d if d is None or d[1] is None else grow(d) for n, d in datas.items()}
+
+
+def stack_route_data(datas: list) -> tuple:
+  """Route sets of ``CarTrack.route_data`` with as many routes each, their road maps grown to
+  one size, stacked along a new leading axis (to ``jax.vmap`` an env over them)."""
+  grown = common_road_maps(dict(enumerate(datas)))
+  return jax.tree.map(lambda *xs: jnp.stack(xs), *grown.values())
+
+
 def sample_road_map(road_map: RoadMap, layout: jax.Array, points: jax.Array):
   """Bilinear lookup of (lateral [m], dash phase) at world points (P, 2) on one layout.
   Points off the map read as far off-road."""

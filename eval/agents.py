@@ -9,6 +9,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from envs import track as track_lib
 from eval import evaluate
 from rsdrl import agent_file
 from rsdrl.agent_load import load_agent
@@ -117,7 +118,7 @@ def _arguments(program: dict, first, loaded: dict, route_envs: dict, routes: int
     for name, env in route_envs.items()
   }
   # The program's own road map sets the size too, so that its compile serves the route sets.
-  data = evaluate.common_road_maps({**data, None: program_data})
+  data = track_lib.common_road_maps({**data, None: program_data})
   data.pop(None)
   return states, data
 

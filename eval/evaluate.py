@@ -207,17 +207,6 @@ def route_data(env, num_routes: int = NUM_ROUTES):
   return env.route_data(np.arange(num_routes) % env.config.num_eval_layouts)
 
 
-def common_road_maps(datas: dict) -> dict:
-  """Route sets of ``route_data`` ({name: data}) with their road maps grown to the largest
-  (``track.pad_road_field``), so that one compiled rollout drives them all."""
-  fields = [d[1][0] for d in datas.values() if d is not None and d[1] is not None]
-  if not fields:
-    return datas
-  size = max(f.shape[1] for f in fields)
-  grow = lambda d: (d[0], (track_lib.pad_road_field(d[1][0], size), d[1][1]))  # noqa: E731
-  return {n: d if d is None or d[1] is None else grow(d) for n, d in datas.items()}
-
-
 def lateral_statistics(lateral, alive) -> dict:
   """Per-route accumulators of the absolute lateral error from a per-step trace.
 

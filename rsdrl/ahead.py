@@ -94,6 +94,8 @@ def trainer_jobs(trainer, state, config) -> dict[str, Callable]:
   after its chunks, its evaluation (``eval_every``) and validation (``val_every``), for
   ``state``, as ``CompileAhead`` jobs."""
   s, key = abstract(state), jax.eval_shape(jax.random.PRNGKey, 0)  # an evaluation key
+  if trainer.evaluations is not None:  # both in one rollout (``rsdrl.evaluations``)
+    return {"evaluations": lambda: _compile(trainer.evaluations, s, key)}
   jobs = {}
   if config.eval_every:
     jobs["evaluate"] = lambda: _compile(trainer.evaluate, s, key)

@@ -27,6 +27,7 @@ import numpy as np
 
 from rsdrl import ahead as ahead_lib
 from rsdrl import checkpoint, presets, run_folder
+from rsdrl import evaluations as evaluations_lib
 from rsdrl import val_best as val_best_lib
 from rsdrl.checkpoint import RunError
 from rsdrl.compile_events import compile_seconds
@@ -351,20 +352,22 @@ class _Run:
     config, record = self.config, self.record
     due_eval = bool(config.eval_every) and (epoch_i + 1) % config.eval_every == 0
     due_val = self.val_best is not None and ((epoch_i + 1) % config.val_every == 0 or last)
-    # An evaluation or validation waits for its programs compiled ahead (at once after the
-    # first); the first records how long, and what it still compiled itself (nothing, when
-    # those were the programs it runs).
-    due = [n for n, d in (("evaluate", due_eval), ("validate", due_val)) if d]
+    # Waits for its programs compiled ahead (at once after the first); the first records how
+    # long, and what it still compiled itself (nothing, when those were the programs it runs).
+    due = evaluations_lib.programs(self.trainer, due_eval, due_val)
     report = None if self.ahead is None else self.ahead.wait_timed(*due)
-    first = report is not None and self.ahead_report is None and (due_eval or due_val)
+    first = report is not None and self.ahead_report is None and bool(due)
     with compile_seconds() if first else nullcontext({}) as compiled:
+      key = self.eval_key  # a validation alone leaves the key stream where it is
       if due_eval:
-        self.eval_key, k = jax.random.split(self.eval_key)
-        with self.throughput.timed("evaluate"):
-          record.update(eval_record(jax.device_get(self.trainer.evaluate(self.state, k))))
-      if due_val:
-        with self.throughput.timed("validate"):
-          validated = jax.device_get(self.trainer.validate(self.state))
+        self.eval_key, key = jax.random.split(self.eval_key)
+      evaluated, validated = evaluations_lib.run_due(
+        self.trainer, self.state, key, due_eval, due_val, self.throughput.timed
+      )
+      if evaluated is not None:
+        record.update(eval_record(evaluated))
+      if validated is not None:
+        with self.throughput.timed("val_best"):
           self.val_best.update(validated, self.state.seeds.agent, env_steps)
         record.update(eval_record(validated, "val"))
     if first:

@@ -34,7 +34,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from rsdrl import agents, presets, replay
-from rsdrl import rollout as rollout_lib
+from rsdrl import evaluations as evaluations_lib
 from rsdrl.cpu import batched, cpu_step_chunk, jit_once
 from rsdrl.sharding import DATA, check_divisible, make_mesh, state_shardings
 from rsdrl.config import Config, random_steps
@@ -86,6 +86,9 @@ class Trainer(NamedTuple):
   evaluate: Callable  # (TrainState, key) -> metrics; jitted
   # TrainState -> "val/*" metrics on the fixed validation episodes; jitted; None without val_env
   validate: Callable | None
+  # (TrainState, key) -> (evaluate's, validate's metrics) in one rollout; jitted; None where the
+  # two cannot share one (``rsdrl.evaluations.share_one_rollout``)
+  evaluations: Callable | None
   sizes: Sizes
   mesh: Mesh  # the data mesh
   shardings: Any  # a TrainState of NamedSharding (state_shardings)
@@ -202,36 +205,6 @@ def _make_updates(agent, sizes: Sizes, by_batch):
   return updates
 
 
-def _make_evaluate(agent, config, sizes, e_env, e_chunk, m, prefix, same_episodes, by_batch):
-  """Deterministic policy on ``m`` episodes of ``e_env`` per seed; stats of each env's first
-  episode that ends within ``eval_steps`` steps (sums of per-step metrics), as
-  ``<prefix>/<stat>``. ``same_episodes``: every seed drives the episodes of the one key."""
-  eval_step, eval_reset = batched(e_env.step, e_chunk), batched(e_env.reset, e_chunk)
-
-  def one_seed(agent_state, key):
-    k_reset, k_act = jax.random.split(key)
-    env_state = eval_reset(jax.random.split(k_reset, m))
-    if m % sizes.num_devices == 0:  # the episodes split over the devices like the training envs
-      env_state = jax.lax.with_sharding_constraint(env_state, by_batch)
-
-    def policy(obs):
-      return agent.act(agent_state, obs, k_act, deterministic=True)
-
-    result = rollout_lib.rollout(eval_step, policy, env_state, config.eval_steps)
-    return rollout_lib.first_episode_means(result, prefix)
-
-  def evaluate(state: TrainState, key):
-    n_seeds = sizes.num_seeds
-    keys = (
-      jnp.broadcast_to(key, (n_seeds,) + key.shape)
-      if same_episodes
-      else jax.random.split(key, n_seeds)
-    )
-    return jax.vmap(one_seed)(state.seeds.agent, keys)
-
-  return evaluate
-
-
 def _make_chunk(config: Config, sizes: Sizes, env_step, updates, traces: dict):
   """``chunk(state) -> (state, sums)``: ``chunk_steps`` iterations of every seed's env step and,
   once learning has started, its updates; counts its traces in ``traces["chunk"]``."""
@@ -325,9 +298,9 @@ def make_train(
   # Chunked on a single-device CPU only: a chunked loop would cut across the env axis's sharding.
   chunk_envs = mesh.devices.flat[0].platform == "cpu" and num_devices == 1
 
-  def env_chunk(e, count):
+  def env_chunk(e, count, banks=1):
     nv = getattr(e.unwrapped, "nv", None)
-    return cpu_step_chunk(nv, count, config.num_seeds) if chunk_envs else None
+    return cpu_step_chunk(nv, count, config.num_seeds * banks) if chunk_envs else None
 
   chunk = env_chunk(env, n)
   step_envs, reset_envs = batched(env.step, chunk), batched(env.reset, chunk)
@@ -348,7 +321,9 @@ def make_train(
 
   def make_evaluate(e_env, m: int, prefix: str, same_episodes: bool):
     e_chunk = env_chunk(e_env, m)
-    return _make_evaluate(agent, config, sizes, e_env, e_chunk, m, prefix, same_episodes, by_batch)
+    return evaluations_lib.make_evaluate(
+      agent, config, sizes, e_env, e_chunk, m, prefix, same_episodes, by_batch
+    )
 
   evaluate = make_evaluate(eval_env, config.eval_envs, "eval", same_episodes=False)
 
@@ -361,6 +336,13 @@ def make_train(
     validate = jax.jit(
       lambda state: val_fn(state, val_key), in_shardings=(shardings,), out_shardings=replicated
     )
+  evaluations = None
+  if evaluations_lib.share_one_rollout(config, eval_env, val_env):
+    e_chunk = env_chunk(eval_env, config.eval_envs, banks=2)
+    both = evaluations_lib.make_evaluations(
+      agent, config, sizes, eval_env, val_env, e_chunk, by_batch, val_key
+    )
+    evaluations = jax.jit(both, in_shardings=(shardings, replicated), out_shardings=replicated)
   return Trainer(
     init=jit_once(init, in_shardings=(replicated,), out_shardings=shardings),
     chunk=jax.jit(
@@ -368,6 +350,7 @@ def make_train(
     ),
     evaluate=jax.jit(evaluate, in_shardings=(shardings, replicated), out_shardings=replicated),
     validate=validate,
+    evaluations=evaluations,
     sizes=sizes,
     mesh=mesh,
     shardings=shardings,

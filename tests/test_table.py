@@ -217,10 +217,10 @@ def test_small_table_end_to_end(tmp_path):
   trained = part["trained"]
   assert trained["scoring_compiled_ahead"]["ok"] and trained["scoring_compiled_ahead"]["seconds"]
   assert "jit(run)" not in trained["eval_lowered"], trained["eval_lowered"]
-  # So was the training's validation program (once the first chunk had run), which its first
-  # validation waited for and then ran without a compile.
+  # So was the training's one program of its evaluations and validations (once the first
+  # chunk had run), which its first evaluation waited for and then ran without a compile.
   ahead = trained["perf"]["compiled_ahead"]
-  assert set(ahead["seconds"]) == {"validate"} and ahead["seconds"]["validate"] > 0
+  assert set(ahead["seconds"]) == {"evaluations"} and ahead["seconds"]["evaluations"] > 0
   assert ahead["waited_s"] >= 0
   assert sum(ahead["first_call_compile_s"].values()) < 1.0, ahead
   # The first chunk was compiled from the state's shapes beside the init: the chunk ran the
@@ -229,16 +229,18 @@ def test_small_table_end_to_end(tmp_path):
   assert perf["chunk_compiled_ahead"]["seconds"]["chunk"] > 0
   assert perf["chunk_traces"] == 1 and perf["chunk_executables"] == 1
   assert perf["first_chunk_compile_s"] == {}
-  # The validations during training (the held-out curve runs the same code, with another env
-  # and a key per evaluation; off here, to save its compile): the mean over the seeds, and each
-  # seed's own value.
+  # The held-out curve and the validations during training, every epoch: the mean over the
+  # seeds, and each seed's own value.
   logged = [json.loads(line) for line in (runs / "small/sac-sensor.s0-1/metrics.jsonl").open()]
   evals = [r for r in logged if "val/lateral_rmse" in r]
   assert evals and [r["epoch"] for r in evals] == [r["epoch"] for r in logged]  # every epoch
   for r in evals:
-    assert r["seeds/val/episodes"] == [2.0, 2.0]  # 2 envs per seed, episodes end in 50 steps
-    per_seed = r["seeds/val/lateral_rmse"]
-    assert np.all(np.isfinite(per_seed)) and per_seed[0] != per_seed[1]
+    for split in ("eval", "val"):
+      assert r[f"seeds/{split}/episodes"] == [2.0, 2.0]  # 2 envs per seed, ends in 50 steps
+      per_seed = r[f"seeds/{split}/lateral_rmse"]
+      assert np.all(np.isfinite(per_seed)) and per_seed[0] != per_seed[1]
+    assert r["seeds/eval/lateral_rmse"] != r["seeds/val/lateral_rmse"]  # other layouts'
+  assert part["trained"]["perf"]["between_chunks_s"]["evaluate_and_validate"] > 0
   # The validation-best reading: with no validation at which every episode reached its goal
   # (this budget), each seed's validation-best agent is its final one, and so is its score.
   vb = part["val_best"]

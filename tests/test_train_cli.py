@@ -166,8 +166,8 @@ def test_short_run_outputs_resume_and_refusals(tmp_path, capsys, caplog):
   # The loop's time between chunks, by what it did (the first evaluation compiles here), apart
   # from the chunks' time in the loop's wall time.
   between = perf["between_chunks_s"]
-  assert set(between) == {"records", "evaluate", "validate", "checkpoint"}
-  assert min(between.values()) > 0
+  assert set(between) == {"records", "evaluate", "validate", "val_best", "checkpoint"}
+  assert min(v for k, v in between.items() if k != "val_best") > 0  # (a host update: < 1 ms)
   assert perf["first_chunk_s"] + sum(between.values()) < perf["wall_s"]
 
   # Resume (config from the checkpoint, new budget) continues at the saved step.

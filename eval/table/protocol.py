@@ -82,9 +82,10 @@ SMALL_PROTOCOL = {
     "block_channels": (4,),
     "block_strides": (2,),
     "image_features": 8,
-    # The validations of the paper protocol, small: every epoch, 2 episodes per seed. Its
-    # held-out curve (the same code on the held-out env) is off: one MJX compile less.
-    "eval_every": 0,
+    # The held-out curve and the validations of the paper protocol, small: every epoch, 2
+    # episodes per seed each, in one rollout as there (``rsdrl.evaluations``).
+    "eval_every": 1,
+    "eval_envs": 2,
     "eval_steps": 50,
     "val_every": 1,
     "val_envs": 2,

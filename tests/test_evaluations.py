@@ -1,0 +1,138 @@
+"""The periodic evaluation and validation in one rollout (``rsdrl.evaluations``): the same
+values as each in its own program, when they share one, and the loop's use of it."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from brax.envs.base import Wrapper
+
+from rsdrl import loop
+from rsdrl.config import Config
+from rsdrl.evaluations import share_one_rollout
+from rsdrl.trainer import make_train
+from tests import probe_env
+
+
+@dataclasses.dataclass(frozen=True)
+class BankConfig:
+  layouts: str
+  episode_length: int = 10
+
+
+class BankedProbe(probe_env.ProbeEnv):
+  """The probe whose targets come from a bank of ``layouts``, one drawn per reset; like
+  ``CarTrack``, ``on_routes(data)`` drives it on the bank ``data`` and ``banks_data`` stacks
+  banks."""
+
+  def __init__(self, layouts: str, size: int = 5, auto_reset: bool = True):
+    super().__init__("sensor", auto_reset=auto_reset)
+    self.config = BankConfig(layouts)
+    offset = {"train": 0, "eval": 1, "val": 2}[layouts]
+    self.bank = jax.random.uniform(jax.random.PRNGKey(offset), (size, 2), minval=-0.9, maxval=0.9)
+
+  @property
+  def num_layouts(self) -> int:
+    return self.bank.shape[0]
+
+  def _fresh(self, key):
+    kp, kg = jax.random.split(key)
+    point = jax.random.uniform(kp, (2,), minval=-0.9, maxval=0.9)
+    return point, self.bank[jax.random.randint(kg, (), 0, self.num_layouts)]
+
+  def on_routes(self, data):
+    env = BankedProbe.__new__(BankedProbe)
+    env.__dict__.update(self.__dict__, bank=data)
+    return env
+
+  def banks_data(self, *others):
+    return jnp.stack([e.bank for e in (self, *others)])
+
+
+class Passthrough(Wrapper):
+  """A wrapper that changes nothing: the rollout must keep it around the banks' env."""
+
+
+CONFIG = Config(
+  env="tests.probe_env:Probe",
+  obs="sensor",
+  num_seeds=2,
+  num_envs=4,
+  steps_per_epoch=10,
+  chunk_steps=5,
+  learning_starts=20,
+  batch_size=8,
+  replay_capacity=200,
+  hidden_sizes=(8,),
+  total_steps=120,
+  eval_every=1,
+  val_every=1,
+  eval_envs=6,
+  val_envs=6,
+  eval_steps=12,
+  checkpoint_every=0,
+  progress=False,
+)
+
+
+def test_one_rollout_gives_each_programs_values():
+  train, held_out, val = (Passthrough(BankedProbe(s)) for s in ("train", "eval", "val"))
+  trainer = make_train(CONFIG, train, held_out, val_env=val)
+  assert trainer.evaluations is not None
+  state = trainer.init(jax.random.PRNGKey(0))
+  key = jax.random.PRNGKey(7)
+  evaluated, validated = jax.device_get(trainer.evaluations(state, key))
+  for got, want in [
+    (evaluated, trainer.evaluate(state, key)),
+    (validated, trainer.validate(state)),
+  ]:
+    assert sorted(got) == sorted(want)
+    for k in want:
+      assert np.shape(got[k]) == (CONFIG.num_seeds,), k
+      np.testing.assert_allclose(got[k], jax.device_get(want[k]), rtol=1e-6, atol=1e-7, err_msg=k)
+  # Seeds and banks drive episodes of their own: the halves and the seeds differ.
+  assert evaluated["eval/episode_return"][0] != validated["val/episode_return"][0]
+  assert evaluated["eval/episode_return"][0] != evaluated["eval/episode_return"][1]
+
+
+def test_which_evaluations_share_a_rollout():
+  held_out, val = BankedProbe("eval"), BankedProbe("val")
+  assert share_one_rollout(CONFIG, held_out, val)
+  assert share_one_rollout(CONFIG, Passthrough(held_out), Passthrough(val))
+  for config, a, b in [
+    (CONFIG, held_out, None),  # no validation
+    (CONFIG.replace(val_every=2), held_out, val),  # due at other epochs
+    (CONFIG.replace(val_envs=4), held_out, val),  # other episode counts
+    (CONFIG, Passthrough(held_out), val),  # other wrappers
+    (CONFIG, held_out, BankedProbe("val", size=4)),  # banks of other sizes
+    (CONFIG, probe_env.ProbeEnv("sensor"), probe_env.ProbeEnv("sensor")),  # no banks
+  ]:
+    assert not share_one_rollout(config, a, b)
+  other = BankedProbe("val")
+  other.config = BankConfig("val", episode_length=20)  # another env, not only other layouts
+  assert not share_one_rollout(CONFIG, held_out, other)
+
+
+def test_loop_runs_both_in_one_program_compiled_ahead(tmp_path):
+  train, held_out, val = (BankedProbe(s) for s in ("train", "eval", "val"))
+  # Three epochs, both due every second: epoch 2 reads both halves of the shared program,
+  # epoch 3 (the last, which always validates) its validation alone.
+  config = CONFIG.replace(val_every=2, eval_every=2)
+  loop.run(
+    config, train, tmp_path / "run", eval_env=held_out, val_env=val, compile_ahead=True, log=str
+  )
+  records = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+  assert [("eval/episode_return" in r, "val/episode_return" in r) for r in records] == [
+    (False, False),
+    (True, True),
+    (False, True),
+  ]
+  perf = json.loads((tmp_path / "run" / "perf.json").read_text())
+  assert set(perf["compiled_ahead"]["seconds"]) == {"evaluations"}
+  between = perf["between_chunks_s"]
+  assert {"evaluate_and_validate", "val_best"} <= set(between)
+  assert not {"evaluate", "validate"} & set(between)
