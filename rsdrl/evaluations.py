@@ -63,23 +63,31 @@ def share_one_rollout(config, eval_env, val_env) -> bool:
   two layout banks of one size."""
   if val_env is None or not config.eval_every or config.val_every != config.eval_every:
     return False
-  if config.eval_envs != config.val_envs or _chain(eval_env) != _chain(val_env):
+  if config.eval_envs != config.val_envs or not _same_chain(eval_env, val_env):
     return False
   inner, other = eval_env.unwrapped, val_env.unwrapped
-  if not hasattr(inner, "banks_data") or not inner.num_layouts:
+  if not hasattr(inner, "banks_data") or not getattr(inner, "num_layouts", 0):
     return False  # not a CarTrack, or one on random layouts
-  if inner.num_layouts != other.num_layouts:
+  if inner.num_layouts != getattr(other, "num_layouts", 0):
     return False
   return dataclasses.replace(other.config, layouts=inner.config.layouts) == inner.config
 
 
-def _chain(env) -> list[type]:
-  """The classes of ``env``'s wrappers (brax's ``Wrapper.env``) and of the env inside."""
-  chain = [type(env)]
+def _same_chain(a, b) -> bool:
+  try:
+    return _chain(a) == _chain(b)
+  except (TypeError, ValueError):  # settings that do not compare (arrays): not the same
+    return False
+
+
+def _chain(env) -> list:
+  """The classes and settings of ``env``'s wrappers (brax's ``Wrapper.env``), then the class of
+  the env inside."""
+  chain = []
   while env.unwrapped is not env and hasattr(env, "env"):
+    chain.append((type(env), {k: v for k, v in vars(env).items() if k != "env"}))
     env = env.env
-    chain.append(type(env))
-  return chain
+  return [*chain, type(env)]
 
 
 def _on_routes(env, data):

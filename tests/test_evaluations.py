@@ -11,10 +11,12 @@ import jax.numpy as jnp
 import numpy as np
 from brax.envs.base import Wrapper
 
+from rsdrl import evaluations as evaluations_lib
 from rsdrl import loop
 from rsdrl.config import Config
 from rsdrl.evaluations import share_one_rollout
 from rsdrl.trainer import make_train
+from rsdrl.val_best import read_val_best
 from tests import probe_env
 
 
@@ -57,6 +59,7 @@ class Passthrough(Wrapper):
   """A wrapper that changes nothing: the rollout must keep it around the banks' env."""
 
 
+SPLITS = ("eval/", "val/", "seeds/eval/", "seeds/val/")  # the records' evaluation keys
 CONFIG = Config(
   env="tests.probe_env:Probe",
   obs="sensor",
@@ -115,24 +118,43 @@ def test_which_evaluations_share_a_rollout():
   other = BankedProbe("val")
   other.config = BankConfig("val", episode_length=20)  # another env, not only other layouts
   assert not share_one_rollout(CONFIG, held_out, other)
+  wrapped = Passthrough(val)
+  wrapped.action_repeat = 2  # a wrapper's own setting differs
+  assert not share_one_rollout(CONFIG, Passthrough(held_out), wrapped)
 
 
-def test_loop_runs_both_in_one_program_compiled_ahead(tmp_path):
-  train, held_out, val = (BankedProbe(s) for s in ("train", "eval", "val"))
-  # Three epochs, both due every second: epoch 2 reads both halves of the shared program,
-  # epoch 3 (the last, which always validates) its validation alone.
+def test_loop_runs_both_in_one_program_with_the_same_records(tmp_path, monkeypatch):
+  """Three epochs, both due every second: epoch 2 reads both halves of the shared program,
+  epoch 3 (the last, which always validates) its validation alone; the records and the
+  validation-best choice are those of the two programs apart."""
   config = CONFIG.replace(val_every=2, eval_every=2)
-  loop.run(
-    config, train, tmp_path / "run", eval_env=held_out, val_env=val, compile_ahead=True, log=str
-  )
-  records = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
-  assert [("eval/episode_return" in r, "val/episode_return" in r) for r in records] == [
+
+  def run(name):
+    train, held_out, val = (BankedProbe(s) for s in ("train", "eval", "val"))
+    run_dir = tmp_path / name
+    loop.run(config, train, run_dir, eval_env=held_out, val_env=val, compile_ahead=True, log=str)
+    lines = (run_dir / "metrics.jsonl").read_text().splitlines()
+    records = [{k: v for k, v in json.loads(x).items() if k.startswith(SPLITS)} for x in lines]
+    return records, json.loads((run_dir / "perf.json").read_text()), read_val_best(run_dir)[0]
+
+  shared, perf, chosen = run("shared")
+  assert [("eval/episode_return" in r, "val/episode_return" in r) for r in shared] == [
     (False, False),
     (True, True),
     (False, True),
   ]
-  perf = json.loads((tmp_path / "run" / "perf.json").read_text())
   assert set(perf["compiled_ahead"]["seconds"]) == {"evaluations"}
   between = perf["between_chunks_s"]
   assert {"evaluate_and_validate", "val_best"} <= set(between)
   assert not {"evaluate", "validate"} & set(between)
+  monkeypatch.setattr(evaluations_lib, "share_one_rollout", lambda *args: False)
+  apart, perf, chosen_apart = run("apart")
+  assert set(perf["compiled_ahead"]["seconds"]) == {"evaluate", "validate"}
+  assert len(apart) == len(shared)
+  for got, want in zip(shared, apart):
+    assert sorted(got) == sorted(want)
+    for k in want:
+      np.testing.assert_allclose(got[k], want[k], rtol=1e-6, atol=1e-7, err_msg=k)
+  assert chosen["chosen_at_env_steps"] == chosen_apart["chosen_at_env_steps"]
+  for got, want in zip(chosen["val_lateral_rmse"], chosen_apart["val_lateral_rmse"]):
+    assert got == want or abs(got - want) <= 1e-6 * abs(want)  # None where none was chosen
