@@ -160,15 +160,11 @@ def test_learning_starts_seeds_and_trace_count(tiny_config, probe):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(
-  "learner",
-  [{}, {"compute_dtype": "bfloat16", "conv_impl": "patches"}],
-  ids=["float32", "bf16_patches"],
-)
-def test_learns_probe_with_fusion(tiny_config, probe, optimum, learner):
+def test_learns_probe_with_fusion(tiny_config, probe, optimum):
   """The residual image branch and the fusion concat end to end (with random-shift
-  augmentation), as written and under the Table I protocol's learner settings for the rows with
-  an image (bf16 convs and dense layers, convs as patches GEMMs)."""
+  augmentation), under the Table I protocol's learner settings of the rows with an image: bf16
+  convs and dense layers, the convs as patches GEMMs (equal to lax's convs forward and backward,
+  and bf16 close to float32: tests/test_networks.py)."""
   obs, algo = "fusion", "sac"
   config = tiny_config(
     algo=algo,
@@ -179,7 +175,8 @@ def test_learns_probe_with_fusion(tiny_config, probe, optimum, learner):
     block_channels=(4,),
     block_strides=(2,),
     augment=True,
-    **learner,
+    compute_dtype="bfloat16",
+    conv_impl="patches",
   )
   trainer, state, _ = train_probe(config, probe(obs), optimized=True)  # 800 conv updates
   agent_state = jax.tree.map(lambda x: x[0], state.seeds.agent)
