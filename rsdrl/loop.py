@@ -111,8 +111,7 @@ def run(
     (run_dir / "config.json").write_text(json.dumps(config.to_dict(), indent=2))
   if ahead:
     jobs = {**ahead_lib.trainer_jobs(trainer, training.state, config), **(ahead_jobs or {})}
-    # Two workers: the evaluation and validation programs compile side by side, the first
-    # evaluation waiting for both; the later jobs follow as a worker frees.
+    # Two workers: the evaluations' programs and the caller's jobs compile side by side.
     training.ahead = ahead_lib.CompileAhead(jobs, log, workers=2)
   perf = training.epochs(start_epoch, meta, resume).perf(trainer, training.stopped_by)
   perf["compiled_ahead"], perf["setup_s"] = training.ahead_report, setup_s
