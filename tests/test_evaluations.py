@@ -158,3 +158,29 @@ def test_loop_runs_both_in_one_program_with_the_same_records(tmp_path, monkeypat
   assert chosen["chosen_at_env_steps"] == chosen_apart["chosen_at_env_steps"]
   for got, want in zip(chosen["val_lateral_rmse"], chosen_apart["val_lateral_rmse"]):
     assert got == want or abs(got - want) <= 1e-6 * abs(want)  # None where none was chosen
+
+
+def test_cartrack_banks_as_data_reset_as_each_env():
+  """``CarTrack.banks_data``: each bank as data (the held-out one with its road map grown to the
+  validation one's size) resets to the same layouts, images and sensors as its own env."""
+  import envs
+
+  overrides = {"obs": "fusion", "image_height": 16, "image_width": 16}
+  held_out = envs.make("CarTrack", overrides, held_out=True, wrap=False)
+  val = envs.make("CarTrack", overrides, validation=True, wrap=False)
+  banks = held_out.banks_data(val)
+  assert banks[1][0].shape[:2] == (2, held_out.num_layouts)  # road fields of one size
+  keys = jax.random.split(jax.random.PRNGKey(3), 4)
+
+  @jax.jit
+  def resets(banks):
+    out = []
+    for i, env in enumerate((held_out, val)):
+      bank = held_out.on_routes(jax.tree.map(lambda x, i=i: x[i], banks))
+      out.append((jax.vmap(env.reset)(keys), jax.vmap(bank.reset)(keys)))
+    return out
+
+  for own, as_data in jax.device_get(resets(banks)):
+    np.testing.assert_array_equal(as_data.info["layout"], own.info["layout"])
+    np.testing.assert_array_equal(as_data.obs["image"], own.obs["image"])
+    np.testing.assert_array_equal(as_data.obs["sensor"], own.obs["sensor"])
