@@ -99,6 +99,16 @@ PARTS = {
     ["--algos", "sac", "ddpg"],
     420,
   ),
+  # Where the seeds' time goes under patches convs: the four timings above with a trace of 10
+  # updates each (the kernels by kind and the largest ones), one seed against 3 and against
+  # one seed at 3x the batch.
+  "seeds_profile": (
+    "bench_gpu_seeds_32px_profile.json",
+    "eval.bench.seeds",
+    ["--algos", "sac", "--conv-impls", "patches", "--updates", "100", "--repeats", "3"]
+    + ["--profile", "10"],
+    150,
+  ),
   # The seconds before a part's steady loop per set of XLA flags (eval/bench/compile.py), and
   # with the first chunk compiled beside the init: the Table I part's setup, its first chunk's
   # trace / lowering / XLA compile, then its steady chunks.

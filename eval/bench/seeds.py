@@ -2,9 +2,11 @@
 RGB fusion, batch 256, bf16), one seed plain and 1 / 3 seeds under ``jax.vmap`` as the trainer
 runs them, and one seed at the seeds' summed batch (the same work in one network), per
 ``conv_impl`` ("lax": a vmapped conv is a grouped convolution; "patches": a batched GEMM). Each
-timing comes with XLA's flop and byte counts of its compiled update.
+timing comes with XLA's flop and byte counts of its compiled update, and with ``--profile N``
+a trace of N more updates (``eval.bench.profile``: the kernels by kind and the largest ones).
 
     python -m eval.bench.seeds --out docs/results/bench_gpu_seeds_32px.json
+    python -m eval.bench.seeds --conv-impls patches --profile 10 --out seeds_profile.json
     python -m eval.bench.seeds --tiny --out /tmp/seeds.json    # the CPU schema check
 """
 
@@ -22,16 +24,20 @@ import numpy as np
 from eval import provenance
 from eval.bench.common import machine_info
 from eval.bench.learner import cost, fake_buffer, floors
+from eval.bench.profile import keep_command_buffers, profile_calls
 from rsdrl import agents, presets, replay
 from rsdrl.config import ALGOS, CONV_IMPLS
 
 CAPACITY, NUM_ENVS, ACTION_SIZE = 8192, 16, 2
 _NAMES = {None: "one_seed", 1: "vmap_one_seed", "wide": "one_seed_wide_batch"}
+# --cases: one seed, one seed vmapped, the seeds vmapped, one seed at the seeds' summed batch.
+CASES = ("one_seed", "vmap_one_seed", "vmap_seeds", "one_seed_wide_batch")
 
 
-def _timed(config, seeds: int | None, size: int, updates: int, repeats: int) -> dict:
+def _timed(config, seeds: int | None, size: int, updates: int, repeats: int, profile: int) -> dict:
   """Median ms per update of ``seeds`` vmapped seeds (None: one seed, no vmap), with XLA's
-  flop and byte counts of the compiled update and the device's floors for them."""
+  flop and byte counts of the compiled update and the device's floors for them, and a trace
+  of ``profile`` more updates (none at 0)."""
   agent = agents.get(config.algo)
   spec = {
     "image": jax.ShapeDtypeStruct((size, size, 3), jnp.uint8),
@@ -72,16 +78,56 @@ def _timed(config, seeds: int | None, size: int, updates: int, repeats: int) -> 
   if not np.all(np.isfinite(np.asarray(loss))):
     raise FloatingPointError(f"non-finite critic loss under {config.conv_impl}, seeds={seeds}")
   ms = float(np.median(times))
+  prof = None
+  if profile:
+    carry = {"state": state}
+
+    def one():
+      carry["state"], loss_ = update(carry["state"], buf, step_keys[0])
+      return loss_
+
+    prof = profile_calls(one, profile, unit="update")
   tflops = None if counts["flops"] is None else counts["flops"] / ms * 1e-9
   return {
     "ms": ms,
     **counts,
     "tflop_per_s": tflops,
     **floors(counts["flops"], counts["bytes_accessed"]),
+    **({"profile": prof} if profile else {}),
+  }
+
+
+def _row(config, args, size: int, updates: int, repeats: int) -> dict:
+  """The timings of ``args.cases`` for one config, and the N-seed to one-seed ratio."""
+  # One seed at the seeds' summed batch: the same sample count in one network's GEMMs.
+  wide = config.replace(batch_size=config.batch_size * args.seeds)
+  runs = {
+    "one_seed": (config, None),
+    "vmap_one_seed": (config, 1),
+    "vmap_seeds": (config, args.seeds),
+    "one_seed_wide_batch": (wide, None),
+  }
+  got = {}
+  for case in args.cases:
+    cfg, seeds = runs[case]
+    got[seeds if case != "one_seed_wide_batch" else "wide"] = _timed(
+      cfg, seeds, size, updates, repeats, args.profile
+    )
+  names = {None: "ms_one_seed", 1: "ms_vmap_one_seed", args.seeds: f"ms_vmap_{args.seeds}_seeds"}
+  names["wide"] = f"ms_one_seed_batch_x{args.seeds}"
+  both = None in got and args.seeds in got
+  return {
+    "algo": config.algo,
+    "conv_impl": config.conv_impl,
+    "fused_critics": config.fused_critics,
+    **{names[s]: got[s]["ms"] for s in got},
+    "ratio": got[args.seeds]["ms"] / got[None]["ms"] if both else None,
+    "counts": {_NAMES.get(s, f"vmap_{s}_seeds"): got[s] for s in got},
   }
 
 
 def main(argv=None) -> int:
+  keep_command_buffers(sys.argv[1:] if argv is None else argv)  # before jax's backend is up
   p = argparse.ArgumentParser(prog="python -m eval.bench.seeds", description=__doc__)
   p.add_argument("--algos", nargs="+", default=["sac"], choices=ALGOS)
   p.add_argument("--conv-impls", nargs="+", default=list(CONV_IMPLS), choices=CONV_IMPLS)
@@ -89,6 +135,8 @@ def main(argv=None) -> int:
   p.add_argument("--fused", action="store_true", help="also with fused_critics")
   p.add_argument("--updates", type=int, default=200)
   p.add_argument("--repeats", type=int, default=5)
+  p.add_argument("--cases", nargs="+", default=list(CASES), choices=CASES)
+  p.add_argument("--profile", type=int, default=0, help="trace this many more updates per case")
   p.add_argument("--tiny", action="store_true", help="tiny networks and images (CPU check)")
   p.add_argument("--out", required=True, help="the JSON to write")
   args = p.parse_args(argv)
@@ -96,6 +144,8 @@ def main(argv=None) -> int:
     p.error(f"--out {args.out}: {problem}")
   if args.seeds < 2:
     p.error(f"--seeds must be at least 2, got {args.seeds}")
+  if args.profile < 0:
+    p.error(f"--profile must be 0 (none) or a number of updates to trace, got {args.profile}")
   size, updates, repeats = (8, 3, 2) if args.tiny else (32, args.updates, args.repeats)
   rows = []
   for algo in args.algos:
@@ -106,21 +156,7 @@ def main(argv=None) -> int:
     for fused in (False, True) if args.fused else (False,):
       for impl in args.conv_impls:
         config = base.replace(conv_impl=impl, fused_critics=fused)
-        got = {s: _timed(config, s, size, updates, repeats) for s in (None, 1, args.seeds)}
-        # One seed at the seeds' summed batch: the same sample count in one network's GEMMs.
-        wide = config.replace(batch_size=config.batch_size * args.seeds)
-        got["wide"] = _timed(wide, None, size, updates, repeats)
-        row = {
-          "algo": algo,
-          "conv_impl": impl,
-          "fused_critics": fused,
-          "ms_one_seed": got[None]["ms"],
-          "ms_vmap_one_seed": got[1]["ms"],
-          f"ms_vmap_{args.seeds}_seeds": got[args.seeds]["ms"],
-          f"ms_one_seed_batch_x{args.seeds}": got["wide"]["ms"],
-          "ratio": got[args.seeds]["ms"] / got[None]["ms"],
-          "counts": {_NAMES.get(s, f"vmap_{s}_seeds"): got[s] for s in got},
-        }
+        row = _row(config, args, size, updates, repeats)
         rows.append(row)
         print(json.dumps(row), flush=True)
         payload = {"machine": machine_info(), "args": vars(args), "image_size": size, "rows": rows}
