@@ -441,6 +441,39 @@ def test_bench_plan_parts_parse(tmp_path):
   )
 
 
+def test_seeds_bench_names_each_case_it_runs(tmp_path, monkeypatch):
+  """eval.bench.seeds runs the cases asked for (the plan's seeds_profile part among them), with
+  the vmapped seeds, batch and trace each names, and the ratio only where both ends ran."""
+  from eval.bench import plan as bench_plan
+  from eval.bench import seeds as seeds_bench
+
+  calls = []
+
+  def fake_timed(config, seeds, size, updates, repeats, profile):
+    calls.append((config.conv_impl, seeds, config.batch_size, profile))
+    return {"ms": {None: 2.0, 1: 2.5, 3: 5.0}[seeds] * config.batch_size / 256}
+
+  monkeypatch.setattr(seeds_bench, "_timed", fake_timed)
+  monkeypatch.setattr(seeds_bench, "keep_command_buffers", lambda argv: False)
+  out = tmp_path / "s.json"
+  assert seeds_bench.main(bench_plan.PARTS["seeds_profile"][2] + ["--out", str(out)]) == 0
+  assert calls == [("patches", None, 256, 10), ("patches", 1, 256, 10)] + [
+    ("patches", 3, 256, 10),
+    ("patches", None, 768, 10),
+  ]
+  (row,) = json.loads(out.read_text())["rows"]
+  assert row["ms_one_seed"] == 2.0 and row["ms_vmap_3_seeds"] == 5.0
+  assert row["ms_vmap_one_seed"] == 2.5 and row["ms_one_seed_batch_x3"] == 6.0
+  assert row["ratio"] == 2.5
+  assert set(row["counts"]) == {"one_seed", "vmap_one_seed", "vmap_3_seeds", "one_seed_wide_batch"}
+  calls.clear()
+  argv = ["--conv-impls", "lax", "--cases", "one_seed_wide_batch", "--out", str(out)]
+  assert seeds_bench.main(argv) == 0
+  assert calls == [("lax", None, 768, 0)]
+  (row,) = json.loads(out.read_text())["rows"]
+  assert row["ratio"] is None and list(row["counts"]) == ["one_seed_wide_batch"]
+
+
 def test_scoring_bench_counts_nested_compile_stages_once():
   """The scoring bench's split of a scoring's one-time cost: a stage's seconds are the union
   of its events' intervals (a nested jit's trace lies inside its caller's)."""

@@ -29,7 +29,6 @@ from rsdrl import agents, presets, replay
 from rsdrl.config import ALGOS, CONV_IMPLS
 
 CAPACITY, NUM_ENVS, ACTION_SIZE = 8192, 16, 2
-_NAMES = {None: "one_seed", 1: "vmap_one_seed", "wide": "one_seed_wide_batch"}
 # --cases: one seed, one seed vmapped, the seeds vmapped, one seed at the seeds' summed batch.
 CASES = ("one_seed", "vmap_one_seed", "vmap_seeds", "one_seed_wide_batch")
 
@@ -99,30 +98,27 @@ def _timed(config, seeds: int | None, size: int, updates: int, repeats: int, pro
 
 def _row(config, args, size: int, updates: int, repeats: int) -> dict:
   """The timings of ``args.cases`` for one config, and the N-seed to one-seed ratio."""
+  n = args.seeds
   # One seed at the seeds' summed batch: the same sample count in one network's GEMMs.
-  wide = config.replace(batch_size=config.batch_size * args.seeds)
-  runs = {
-    "one_seed": (config, None),
-    "vmap_one_seed": (config, 1),
-    "vmap_seeds": (config, args.seeds),
-    "one_seed_wide_batch": (wide, None),
+  wide = config.replace(batch_size=config.batch_size * n)
+  runs = {  # case: (config, vmapped seeds or None, its names in the row and in "counts")
+    "one_seed": (config, None, "ms_one_seed", "one_seed"),
+    "vmap_one_seed": (config, 1, "ms_vmap_one_seed", "vmap_one_seed"),
+    "vmap_seeds": (config, n, f"ms_vmap_{n}_seeds", f"vmap_{n}_seeds"),
+    "one_seed_wide_batch": (wide, None, f"ms_one_seed_batch_x{n}", "one_seed_wide_batch"),
   }
   got = {}
   for case in args.cases:
-    cfg, seeds = runs[case]
-    got[seeds if case != "one_seed_wide_batch" else "wide"] = _timed(
-      cfg, seeds, size, updates, repeats, args.profile
-    )
-  names = {None: "ms_one_seed", 1: "ms_vmap_one_seed", args.seeds: f"ms_vmap_{args.seeds}_seeds"}
-  names["wide"] = f"ms_one_seed_batch_x{args.seeds}"
-  both = None in got and args.seeds in got
+    cfg, seeds, _, _ = runs[case]
+    got[case] = _timed(cfg, seeds, size, updates, repeats, args.profile)
+  both = "one_seed" in got and "vmap_seeds" in got
   return {
     "algo": config.algo,
     "conv_impl": config.conv_impl,
     "fused_critics": config.fused_critics,
-    **{names[s]: got[s]["ms"] for s in got},
-    "ratio": got[args.seeds]["ms"] / got[None]["ms"] if both else None,
-    "counts": {_NAMES.get(s, f"vmap_{s}_seeds"): got[s] for s in got},
+    **{runs[case][2]: t["ms"] for case, t in got.items()},
+    "ratio": got["vmap_seeds"]["ms"] / got["one_seed"]["ms"] if both else None,
+    "counts": {runs[case][3]: t for case, t in got.items()},
   }
 
 
