@@ -45,7 +45,7 @@ install: $(STAMP)  ## create .venv and install the project (EXTRAS=cuda for a GP
 default = $(filter file,$(origin $(1)))
 option = $(if $(and $(call default,$(1)),$(filter $(3)=%,$(OVERRIDES))),,$(2) $($(1)))
 given = $(if $(and $(call default,$(1)),$(filter 1,$(RESUME))),,$(call option,$(1),$(2),$(3)))
-train: $(STAMP)  ## train an agent: ALGO=sac|ddpg OBS=fusion|image|sensor SEED STEPS NUM_ENVS DEVICES=all|N RUN RESUME=1 PROTOCOL=paper OVERRIDES="key=value ..."
+train: $(STAMP)  ## train an agent: ALGO=sac|ddpg OBS=fusion|image|sensor SEED STEPS NUM_ENVS DEVICES=all|N RUN RESUME=1 PROTOCOL=paper|cpu-quick ENV OVERRIDES="key=value ..."
 	$(PY) -m train $(call given,ALGO,--algo,algo) $(call given,OBS,--obs,obs) \
 	  $(call given,ENV,--env,env) $(call given,SEED,--seed,seed) $(call option,DEVICES,--devices,devices) \
 	  $(if $(STEPS),--steps $(STEPS)) $(if $(NUM_ENVS),--num-envs $(NUM_ENVS)) \
