@@ -109,6 +109,14 @@ PARTS = {
     + ["--profile", "10"],
     150,
   ),
+  # A part's periodic evaluations, one seed and three: the held-out evaluation and the
+  # validation as one rollout and as two, per call (eval/bench/evaluations.py).
+  "evaluations": (
+    "bench_gpu_evaluations.json",
+    "eval.bench.evaluations",
+    ["--repeats", "1"],
+    300,
+  ),
   # The seconds before a part's steady loop per set of XLA flags (eval/bench/compile.py), and
   # with the first chunk compiled beside the init: the Table I part's setup, its first chunk's
   # trace / lowering / XLA compile, then its steady chunks.

@@ -1,0 +1,100 @@
+"""What a Table I part's periodic evaluations cost: the held-out evaluation and the validation
+of the part's trainer, as one rollout (``rsdrl.evaluations``, where the protocol shares it) and
+as two, each compiled first and then timed per call, on the trainer's initial state (an
+untrained policy: its episodes tend to run to ``eval_steps``, the longest a call takes).
+
+    python -m eval.bench.evaluations --out docs/results/bench_gpu_evaluations.json
+    python -m eval.bench.evaluations --small --parts sac-fusion.s0 --out /tmp/e.json  # CPU check
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import jax
+import numpy as np
+
+import envs  # first: its quiet mjx import (envs/brax_compat.py)
+from eval import provenance
+from eval.bench.common import machine_info
+from eval.table.protocol import PROTOCOLS, make_config, part_named
+from rsdrl.trainer import make_train
+
+PARTS = ("sac-fusion-layoutsrandom.s0", "sac-fusion-layoutsrandom.s0-2")
+
+
+def _timed(fn, args, repeats: int) -> dict:
+  """Compile seconds, then the median seconds per call of ``fn(*args)`` (to its results on the
+  host), and the held-out or validation episode length of the last call."""
+  t0 = time.perf_counter()
+  compiled = fn.lower(*args).compile()
+  compile_s = time.perf_counter() - t0
+  times, out = [], None
+  for _ in range(repeats):
+    t = time.perf_counter()
+    out = jax.device_get(compiled(*args))
+    times.append(time.perf_counter() - t)
+  lengths = {
+    k: np.asarray(v).tolist()
+    for part in (out if isinstance(out, tuple) else (out,))
+    for k, v in part.items()
+    if k.endswith(("/episode_length", "/episodes"))
+  }
+  return {"compile_s": compile_s, "call_s": float(np.median(times)), "calls": times, **lengths}
+
+
+def measure(protocol: dict, part_name: str, repeats: int) -> dict:
+  part = part_named(protocol, part_name)
+  if part is None:
+    raise ValueError(f"{part_name!r} names no part of the {protocol['name']} protocol")
+  config = make_config(protocol, part)
+  keys = {**dict(config.env_overrides), "obs": config.obs}
+  env = envs.make(config.env, keys)
+  eval_env = envs.make(config.env, keys, held_out=True)
+  val_env = envs.make(config.env, keys, validation=True)
+  trainer = make_train(config, env, eval_env=eval_env, val_env=val_env)
+  state = jax.block_until_ready(trainer.init(jax.random.PRNGKey(config.seed)))
+  key = jax.random.PRNGKey(1)
+  row = {
+    "part": part_name,
+    "num_seeds": trainer.sizes.num_seeds,
+    "eval_envs": config.eval_envs,
+    "val_envs": config.val_envs,
+    "eval_steps": config.eval_steps,
+    "shared": trainer.evaluations is not None,
+    "evaluate": _timed(trainer.evaluate, (state, key), repeats),
+    "validate": _timed(trainer.validate, (state,), repeats),
+  }
+  if trainer.evaluations is not None:
+    row["evaluate_and_validate"] = _timed(trainer.evaluations, (state, key), repeats)
+  return row
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser(prog="python -m eval.bench.evaluations", description=__doc__)
+  p.add_argument("--parts", nargs="+", default=list(PARTS), help="Table I parts, e.g. x.s0-2")
+  p.add_argument("--repeats", type=int, default=2, help="timed calls per program")
+  p.add_argument("--small", action="store_true", help="the small protocol (CPU check)")
+  p.add_argument("--out", required=True, help="the JSON to write")
+  args = p.parse_args(argv)
+  if problem := provenance.output_problem(args.out):
+    p.error(f"--out {args.out}: {problem}")
+  if args.repeats < 1:
+    p.error(f"--repeats must be at least 1, got {args.repeats}")
+  protocol = PROTOCOLS["small" if args.small else "paper"]
+  if bad := [n for n in args.parts if part_named(protocol, n) is None]:
+    p.error(f"--parts: {', '.join(bad)} name no part of the {protocol['name']} protocol")
+  rows = []
+  for name in args.parts:
+    rows.append(measure(protocol, name, args.repeats))
+    print(json.dumps(rows[-1]), flush=True)
+    payload = {"machine": machine_info(), "args": vars(args), "rows": rows}
+    provenance.write_atomic(args.out, json.dumps(payload, indent=1) + "\n")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
