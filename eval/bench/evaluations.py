@@ -1,9 +1,12 @@
 """What a Table I part's periodic evaluations cost: the held-out evaluation and the validation
 of the part's trainer, as one rollout (``rsdrl.evaluations``, where the protocol shares it) and
 as two, each compiled first and then timed per call, on the trainer's initial state (an
-untrained policy: its episodes tend to run to ``eval_steps``, the longest a call takes).
+untrained policy: its episodes tend to run to ``eval_steps``, the longest a call takes), and
+with ``--profile N`` a trace of N more calls (``eval.bench.profile``: the kernels per env step
+with ``--eval-steps`` steps a rollout).
 
     python -m eval.bench.evaluations --out docs/results/bench_gpu_evaluations.json
+    python -m eval.bench.evaluations --eval-steps 50 --profile 1 --out evaluations_profile.json
     python -m eval.bench.evaluations --small --parts sac-fusion.s0 --out /tmp/e.json  # CPU check
 """
 
@@ -20,15 +23,17 @@ import numpy as np
 import envs  # first: its quiet mjx import (envs/brax_compat.py)
 from eval import provenance
 from eval.bench.common import machine_info
+from eval.bench.profile import keep_command_buffers, profile_calls
 from eval.table.protocol import PROTOCOLS, make_config, part_named
 from rsdrl.trainer import make_train
 
 PARTS = ("sac-fusion-layoutsrandom.s0", "sac-fusion-layoutsrandom.s0-2")
 
 
-def _timed(fn, args, repeats: int) -> dict:
+def _timed(fn, args, repeats: int, profile: int, steps: int) -> dict:
   """Compile seconds, then the median seconds per call of ``fn(*args)`` (to its results on the
-  host), and the held-out or validation episode length of the last call."""
+  host), the held-out or validation episode length of the last call, and a trace of
+  ``profile`` more calls (per env step of ``steps`` a rollout)."""
   t0 = time.perf_counter()
   compiled = fn.lower(*args).compile()
   compile_s = time.perf_counter() - t0
@@ -43,14 +48,25 @@ def _timed(fn, args, repeats: int) -> dict:
     for k, v in part.items()
     if k.endswith(("/episode_length", "/episodes"))
   }
-  return {"compile_s": compile_s, "call_s": float(np.median(times)), "calls": times, **lengths}
+  out = {"compile_s": compile_s, "call_s": float(np.median(times)), "calls": times, **lengths}
+  if profile:
+    out["profile"] = profile_calls(
+      lambda: compiled(*args), profile, units_per_call=steps, unit="env step of every env"
+    )
+  return out
 
 
-def measure(protocol: dict, part_name: str, repeats: int) -> dict:
+def measure(protocol: dict, part_name: str, args) -> dict:
   part = part_named(protocol, part_name)
   if part is None:
     raise ValueError(f"{part_name!r} names no part of the {protocol['name']} protocol")
   config = make_config(protocol, part)
+  if args.eval_steps is not None:
+    config = config.replace(eval_steps=args.eval_steps)
+
+  def timed(fn, *fn_args):
+    return _timed(fn, fn_args, args.repeats, args.profile, config.eval_steps)
+
   keys = {**dict(config.env_overrides), "obs": config.obs}
   env = envs.make(config.env, keys)
   eval_env = envs.make(config.env, keys, held_out=True)
@@ -65,18 +81,21 @@ def measure(protocol: dict, part_name: str, repeats: int) -> dict:
     "val_envs": config.val_envs,
     "eval_steps": config.eval_steps,
     "shared": trainer.evaluations is not None,
-    "evaluate": _timed(trainer.evaluate, (state, key), repeats),
-    "validate": _timed(trainer.validate, (state,), repeats),
+    "evaluate": timed(trainer.evaluate, state, key),
+    "validate": timed(trainer.validate, state),
   }
   if trainer.evaluations is not None:
-    row["evaluate_and_validate"] = _timed(trainer.evaluations, (state, key), repeats)
+    row["evaluate_and_validate"] = timed(trainer.evaluations, state, key)
   return row
 
 
 def main(argv=None) -> int:
+  keep_command_buffers(sys.argv[1:] if argv is None else argv)  # before jax's backend is up
   p = argparse.ArgumentParser(prog="python -m eval.bench.evaluations", description=__doc__)
   p.add_argument("--parts", nargs="+", default=list(PARTS), help="Table I parts, e.g. x.s0-2")
   p.add_argument("--repeats", type=int, default=2, help="timed calls per program")
+  p.add_argument("--eval-steps", type=int, help="steps a rollout at most (default: the part's)")
+  p.add_argument("--profile", type=int, default=0, help="trace this many more calls of each")
   p.add_argument("--small", action="store_true", help="the small protocol (CPU check)")
   p.add_argument("--out", required=True, help="the JSON to write")
   args = p.parse_args(argv)
@@ -84,12 +103,16 @@ def main(argv=None) -> int:
     p.error(f"--out {args.out}: {problem}")
   if args.repeats < 1:
     p.error(f"--repeats must be at least 1, got {args.repeats}")
+  if args.eval_steps is not None and args.eval_steps < 1:
+    p.error(f"--eval-steps must be at least 1, got {args.eval_steps}")
+  if args.profile < 0:
+    p.error(f"--profile must be 0 (none) or a number of calls to trace, got {args.profile}")
   protocol = PROTOCOLS["small" if args.small else "paper"]
   if bad := [n for n in args.parts if part_named(protocol, n) is None]:
     p.error(f"--parts: {', '.join(bad)} name no part of the {protocol['name']} protocol")
   rows = []
   for name in args.parts:
-    rows.append(measure(protocol, name, args.repeats))
+    rows.append(measure(protocol, name, args))
     print(json.dumps(rows[-1]), flush=True)
     payload = {"machine": machine_info(), "args": vars(args), "rows": rows}
     provenance.write_atomic(args.out, json.dumps(payload, indent=1) + "\n")

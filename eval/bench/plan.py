@@ -110,11 +110,12 @@ PARTS = {
     150,
   ),
   # A part's periodic evaluations, one seed and three: the held-out evaluation and the
-  # validation as one rollout and as two, per call (eval/bench/evaluations.py).
+  # validation as one rollout and as two, 50 env steps a call, timed and traced
+  # (eval/bench/evaluations.py).
   "evaluations": (
     "bench_gpu_evaluations.json",
     "eval.bench.evaluations",
-    ["--repeats", "1"],
+    ["--eval-steps", "50", "--repeats", "2", "--profile", "1"],
     300,
   ),
   # The seconds before a part's steady loop per set of XLA flags (eval/bench/compile.py), and
