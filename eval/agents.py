@@ -47,6 +47,13 @@ def rollout_route_sets(
   drives the same program, e.g. the held-out one the scoring compiled."""
   which = _as_sets(which)
   first = next(iter(route_envs.values())) if program_env is None else program_env
+  if own := _own_programs(route_envs, first):
+    # A route set on random layouts has no layouts to pass as data: it drives its own program.
+    args = (routes, max_steps, which, one_batch, until_done)
+    shared = {n: e for n, e in route_envs.items() if n not in own}
+    out = rollout_route_sets(source, config, shared, *args, program_env) if shared else {}
+    out.update({n: rollout_route_sets(source, config, {n: e}, *args)[n] for n, e in own.items()})
+    return {n: out[n] for n in route_envs}
   loaded = {w: [load_seed(source, first, i, w) for i in range(config.num_seeds)] for w in which}
   program, one_batch = _setup(first, loaded, config, routes, max_steps, until_done, one_batch)
   states, data = _arguments(program, first, loaded, route_envs, routes)
@@ -70,12 +77,27 @@ def compile_route_sets(
   compiled in a thread while the agents train)."""
   which = _as_sets(which)
   first = next(iter(route_envs.values()))
+  if own := _own_programs(route_envs, first):  # as rollout_route_sets runs them
+    shared = {n: e for n, e in route_envs.items() if n not in own}
+    for group in ([shared] if shared else []) + [{n: e} for n, e in own.items()]:
+      compile_route_sets(config, group, routes, max_steps, which, until_done)
+    return
   loaded = {w: [(*agent_file.zero_state(config, first), config)] * config.num_seeds for w in which}
   program, one_batch = _setup(first, loaded, config, routes, max_steps, until_done, None)
   states, data = _arguments(program, first, loaded, route_envs, routes)
   # Every route set and agent set has the same shapes (road maps grown to one size).
   agents = _stack(list(states.values())) if one_batch else next(iter(states.values()))
   program["run"].lower(next(iter(data.values())), agents).compile()
+
+
+def _own_programs(route_envs: dict, first) -> dict:
+  """The route envs on random layouts (no bank, so no route data) other than ``first``: each
+  draws its tracks in its own resets, so it cannot drive ``first``'s program."""
+  return {
+    n: e
+    for n, e in route_envs.items()
+    if e is not first and not getattr(e.unwrapped, "num_layouts", 0)
+  }
 
 
 def _as_sets(which) -> tuple[str, ...]:

@@ -93,6 +93,25 @@ def _bend_ahead(track, arc, start=17.0, stop=45.0, shift=8.0):
   return track._replace(points=track.points + shift * ramp[:, None] * normal)
 
 
+def test_a_route_set_on_random_layouts_drives_its_own_program():
+  """A route env without a layout bank (a random-layouts row's training map) has no route data
+  to pass: it is scored by its own program, never on the layouts of the first env's."""
+  from types import SimpleNamespace
+
+  from eval.agents import _own_programs
+
+  def env(layouts):
+    e = SimpleNamespace(num_layouts=layouts)
+    e.unwrapped = e
+    return e
+
+  held_out, banked, random_a, random_b = env(25), env(64), env(0), env(0)
+  sets = {"held_out": held_out, "train_map": random_a, "other": banked, "more": random_b}
+  assert list(_own_programs(sets, held_out)) == ["train_map", "more"]
+  assert _own_programs({"held_out": held_out, "train_map": banked}, held_out) == {}
+  assert _own_programs({"train_map": random_a}, random_a) == {}  # the program's own env
+
+
 def test_route_sensor_holds_no_look_ahead_but_the_image_does():
   # Random layouts: the camera reads the road from info["track"] (no precomputed road map).
   # 32 rows: at 16 the highest ground row is only ~9 m ahead, inside the projection's reach.
