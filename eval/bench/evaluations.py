@@ -82,8 +82,9 @@ def measure(protocol: dict, part_name: str, args) -> dict:
     "eval_steps": config.eval_steps,
     "shared": trainer.evaluations is not None,
     "evaluate": timed(trainer.evaluate, state, key),
-    "validate": timed(trainer.validate, state),
   }
+  if trainer.validate is not None:  # the part validates (``val_every``)
+    row["validate"] = timed(trainer.validate, state)
   if trainer.evaluations is not None:
     row["evaluate_and_validate"] = timed(trainer.evaluations, state, key)
   return row
