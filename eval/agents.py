@@ -40,7 +40,8 @@ def rollout_route_sets(
   checkpoint, "val_best": the validation-best agents): ``{name: {which: host arrays with a
   leading seed axis}}``. One trace and one compile serve every agent set and every route set
   (the agents differ only in their parameters, the route sets only in their layouts, both
-  passed as arguments; road maps grown to one size): one run per route set, the agent sets
+  passed as arguments; road maps grown to one size; a route set on random layouts, with no
+  layouts to pass, gets a program of its own): one run per route set, the agent sets
   side by side (``one_batch``, by default off a CPU; False: one run per agent set too).
   ``until_done``: `eval.evaluate.make_rollout`'s. ``program_env``: the env whose rollout is
   compiled (default: the first of ``route_envs``); an env of the same config but its layouts
