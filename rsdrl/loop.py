@@ -360,9 +360,12 @@ class _Run:
       key = self.eval_key  # a validation alone leaves the key stream where it is
       if due_eval:
         self.eval_key, key = jax.random.split(self.eval_key)
+      t0 = time.perf_counter()
       evaluated, validated = evaluations_lib.run_due(
         self.trainer, self.state, key, due_eval, due_val, self.throughput.timed
       )
+      if due:  # this epoch's evaluation and validation, to their results on the host
+        record["perf/evaluations_s"] = time.perf_counter() - t0
       if evaluated is not None:
         record.update(eval_record(evaluated))
       if validated is not None:

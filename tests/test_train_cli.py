@@ -152,9 +152,12 @@ def test_short_run_outputs_resume_and_refusals(tmp_path, capsys, caplog):
     "train/episodes",
     "perf/env_sps",
     "perf/grad_sps",
+    "perf/evaluations_s",
     "eval/episode_return",
   ):
     assert key in last and np.isfinite(last[key]), key
+  # The seconds of each epoch's evaluations, only where some fell due.
+  assert ["perf/evaluations_s" in r for r in records] == [False, True, False, True]
   assert any(p.name.startswith("events.out.tfevents") for p in (run / "tb").iterdir())
   assert checkpoint.steps(run) == [640, 320]
   perf = json.loads((run / "perf.json").read_text())
