@@ -13,6 +13,7 @@ from eval import evaluate
 from eval.bench import scoring as bench_scoring
 from eval.table import parts as table_parts
 from eval.table import plots, protocol, report, scoring, speed_trade
+from eval.table import __main__ as table_cli
 from eval.table.__main__ import main as table_main
 
 
@@ -465,6 +466,15 @@ def test_output_paths_are_checked_before_the_work(tmp_path, capsys):
     table_main(["--small", "--protocol=paper", "--report"])
   assert "give --small or --protocol, not both" in capsys.readouterr().err
   assert afile.read_text() == "keep"
+
+
+def test_no_compile_ahead_reaches_the_parts(tmp_path, monkeypatch):
+  seen = []
+  monkeypatch.setattr(table_cli, "run_table", lambda *a, **kw: seen.append(kw["compile_ahead"]))
+  for flag, ahead in (([], None), (["--no-compile-ahead"], False)):
+    argv = ["--small", *flag, "--no-compile-cache", "--out", str(tmp_path / "t")]
+    assert table_main([*argv, "--runs", str(tmp_path / "r")]) == 0
+  assert seen == [None, False]  # None: rsdrl.ahead's default (on off a CPU)
 
 
 def test_returns_at_equal_env_steps():

@@ -118,6 +118,14 @@ PARTS = {
     ["--eval-steps", "50", "--repeats", "2", "--profile", "1"],
     300,
   ),
+  # The same whole calls (up to 1,000 steps, to the last episode's end) driven by a trained
+  # agent, as a part's evaluations are: what one call costs outside the training loop.
+  "evaluations_trained": (
+    "bench_gpu_evaluations_trained.json",
+    "eval.bench.evaluations",
+    ["--agents", "docs/results/table1/agents/sac-fusion.s0.msgpack", "--repeats", "1"],
+    200,
+  ),
   # The seconds before a part's steady loop per set of XLA flags (eval/bench/compile.py), and
   # with the first chunk compiled beside the init: the Table I part's setup, its first chunk's
   # trace / lowering / XLA compile, then its steady chunks.

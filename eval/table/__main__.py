@@ -68,6 +68,12 @@ def _parser() -> argparse.ArgumentParser:
     "the parts of a row reuse each other's compiles; JAX_COMPILATION_CACHE_DIR, if set, wins)",
   )
   parser.add_argument(
+    "--no-compile-ahead",
+    action="store_true",
+    help="compile the evaluations and the scoring when first called, not in threads while the "
+    "part trains (rsdrl.ahead; the default off a CPU)",
+  )
+  parser.add_argument(
     "--rescore",
     action="store_true",
     help="score the done parts again from their kept agents (OUT/agents/), no training",
@@ -146,6 +152,7 @@ def main(argv=None) -> int:
       args.time_limit,
       args.redo_incomplete,
       extra=not args.no_extra,
+      compile_ahead=False if args.no_compile_ahead else None,
     )
   except ValueError as e:
     print(f"error: {e}", file=sys.stderr)
