@@ -3,6 +3,7 @@
 import importlib.util
 import json
 import os
+import subprocess
 import time
 
 import jax
@@ -506,3 +507,28 @@ def test_compile_bench_refuses_a_bad_part_and_records_a_flag_set_xla_rejects(
   (row,) = json.loads(out.read_text())["rows"]
   assert row["case"] == "bad" and row["xla_flags"].endswith("--xla_no_such_flag=1")
   assert "no_such_flag" in row["error"] and "first_chunk_s" not in row
+
+
+def test_evaluations_loop_bench_runs_each_case_in_its_own_process(tmp_path, monkeypatch):
+  """Each case of eval.bench.evaluations_loop runs in a fresh process with the same arguments,
+  one case each; a case that fails is a row naming its exit, and the command then fails."""
+  from eval.bench import evaluations_loop as loop_bench
+  from eval.bench import plan as bench_plan
+
+  cmds, real_run = [], subprocess.run
+
+  def fake_run(cmd, **kw):
+    if "eval.bench.evaluations_loop" not in cmd:  # the provenance's own commands (git)
+      return real_run(cmd, **kw)
+    cmds.append(cmd[cmd.index("eval.bench.evaluations_loop") + 1 :])
+    case = cmd[-1]
+    out = "" if case == "cached" else f'noise\n{{"case": "{case}", "call_s": 1.5}}\n'
+    return subprocess.CompletedProcess(cmd, 1 if case == "cached" else 0, stdout=out)
+
+  monkeypatch.setattr(loop_bench.subprocess, "run", fake_run)
+  out = tmp_path / "l.json"
+  argv = bench_plan.PARTS["evaluations_loop"][2] + ["--out", str(out)]
+  assert loop_bench.main(argv + ["--cases", "idle", "cached"]) == 1
+  assert cmds == [[*argv, "--case", "idle"], [*argv, "--case", "cached"]]
+  rows = json.loads(out.read_text())["rows"]
+  assert rows == [{"case": "idle", "call_s": 1.5}, {"case": "cached", "error": "exit 1"}]

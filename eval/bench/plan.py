@@ -126,6 +126,15 @@ PARTS = {
     ["--agents", "docs/results/table1/agents/sac-fusion.s0.msgpack", "--repeats", "1"],
     200,
   ),
+  # The same shared call per way the training loop gets its program (eval/bench/
+  # evaluations_loop.py): compiled on an idle card, compiled ahead while chunks train,
+  # called after chunks, loaded from the persistent cache; each case in a fresh process.
+  "evaluations_loop": (
+    "bench_gpu_evaluations_loop.json",
+    "eval.bench.evaluations_loop",
+    ["--agents", "docs/results/table1/agents/sac-fusion.s0.msgpack", "--repeats", "2"],
+    480,
+  ),
   # The seconds before a part's steady loop per set of XLA flags (eval/bench/compile.py), and
   # with the first chunk compiled beside the init: the Table I part's setup, its first chunk's
   # trace / lowering / XLA compile, then its steady chunks.

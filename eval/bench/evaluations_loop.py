@@ -1,0 +1,167 @@
+"""A part's shared evaluation call as the training loop gets its program, case by case: compiled
+on an idle device (``idle``, as ``eval.bench.evaluations``), compiled ahead in a thread while the
+main thread runs training chunks (``ahead``, as ``rsdrl.loop``), compiled on an idle device but
+called right after training chunks (``after_chunks``), and loaded from jax's persistent
+compilation cache (``cached``, as ``eval.table``'s parts). Each case runs in a fresh process
+with an empty persistent cache, so none reuses another's compile.
+
+    python -m eval.bench.evaluations_loop --agents docs/results/table1/agents/sac-fusion.s0.msgpack \\
+      --out docs/results/bench_gpu_evaluations_loop.json
+    python -m eval.bench.evaluations_loop --small --part sac-fusion.s0-1 --out /tmp/l.json  # CPU
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+
+import jax
+import numpy as np
+
+import envs  # first: its quiet mjx import (envs/brax_compat.py)
+from eval import provenance
+from eval.bench.common import machine_info
+from eval.bench.evaluations import with_kept_agents
+from eval.table.protocol import PROTOCOLS, make_config, part_named
+from rsdrl import agent_file
+from rsdrl import ahead as ahead_lib
+from rsdrl.compile_events import compile_seconds
+from rsdrl.trainer import make_train
+
+CASES = ("idle", "ahead", "after_chunks", "cached")
+
+
+def _calls(call, repeats: int) -> dict:
+  """The first call's seconds and the compile stages it ran, then the median of ``repeats``
+  more, each to its results on the host, and the last call's episode lengths."""
+  with compile_seconds() as stages:
+    t = time.perf_counter()
+    out = jax.device_get(call())
+    first = time.perf_counter() - t
+  times = []
+  for _ in range(repeats):
+    t = time.perf_counter()
+    out = jax.device_get(call())
+    times.append(time.perf_counter() - t)
+  lengths = {k: np.asarray(v).tolist() for o in out for k, v in o.items() if "episode_len" in k}
+  return {
+    "first_call_s": first,
+    "first_call_compile_s": stages,
+    "call_s": float(np.median(times)),
+    "calls": times,
+    **lengths,
+  }
+
+
+def _train_while(trainer, state, busy):
+  """Runs training chunks until ``busy()`` is false (at least one); (state, chunks run)."""
+  n = 0
+  while n == 0 or busy():
+    state, sums = trainer.chunk(state)
+    jax.device_get(sums)
+    n += 1
+  return state, n
+
+
+def measure(case: str, args) -> dict:
+  """One case's row, in this process (fresh: nothing compiled yet, an empty persistent cache)."""
+  protocol = PROTOCOLS["small" if args.small else "paper"]
+  config = make_config(protocol, part_named(protocol, args.part))
+  keys = {**dict(config.env_overrides), "obs": config.obs}
+  env = envs.make(config.env, keys)
+  eval_env = envs.make(config.env, keys, held_out=True)
+  val_env = envs.make(config.env, keys, validation=True)
+  trainer = make_train(config, env, eval_env=eval_env, val_env=val_env)
+  if trainer.evaluations is None:
+    raise ValueError(f"{args.part}: its evaluations and validations are two programs, not one")
+  state = trainer.init(jax.random.PRNGKey(config.seed))
+  if args.agents:
+    state = with_kept_agents(state, args.agents)
+  key, row = jax.random.PRNGKey(1), {"case": case}
+  if case in ("idle", "after_chunks"):
+    t = time.perf_counter()
+    trainer.evaluations.lower(state, key).compile()  # jit keeps it for the calls
+    row["compile_s"] = time.perf_counter() - t
+  if case == "after_chunks":
+    state, row["chunks"] = _train_while(trainer, state, lambda: False)
+  if case == "ahead":
+    state, _ = _train_while(trainer, state, lambda: False)  # as the loop: after the first chunk
+    compiling = ahead_lib.CompileAhead(ahead_lib.trainer_jobs(trainer, state, config), print)
+    compiling.start_once()
+    t = time.perf_counter()
+    state, row["chunks"] = _train_while(trainer, state, lambda: not compiling.seconds)
+    compiling.wait()
+    row["compile_s"], row["compiled_ahead_s"] = time.perf_counter() - t, compiling.seconds
+  if case in ("ahead", "after_chunks") and args.agents:
+    state = with_kept_agents(state, args.agents)  # the chunks' updates moved the agents
+  if case == "cached":
+    t = time.perf_counter()
+    jax.device_get(trainer.evaluations(state, key))  # compiles, and writes the cache
+    row["compile_s"] = time.perf_counter() - t
+    jax.clear_caches()  # so the next call loads its program from the persistent cache
+  row.update(_calls(lambda: trainer.evaluations(state, key), args.repeats))
+  return row
+
+
+def _in_subprocess(case: str, argv: list[str]) -> dict:
+  """``case``'s row from a fresh process (its own compiles and persistent cache)."""
+  cmd = [sys.executable, "-m", "eval.bench.evaluations_loop", *argv, "--case", case]
+  done = subprocess.run(cmd, stdout=subprocess.PIPE, text=True)
+  lines = done.stdout.strip().splitlines()
+  if done.returncode != 0 or not lines:
+    return {"case": case, "error": f"exit {done.returncode}"}
+  return json.loads(lines[-1])
+
+
+def _parser() -> argparse.ArgumentParser:
+  p = argparse.ArgumentParser(prog="python -m eval.bench.evaluations_loop", description=__doc__)
+  p.add_argument("--part", default="sac-fusion-layoutsrandom.s0-2", help="a Table I part")
+  p.add_argument("--cases", nargs="+", choices=CASES, default=list(CASES))
+  p.add_argument("--repeats", type=int, default=2, help="timed calls after the first")
+  p.add_argument("--agents", help="a kept-agents file whose final agents drive (default: init)")
+  p.add_argument("--small", action="store_true", help="the small protocol (CPU check)")
+  p.add_argument("--out", help="the JSON to write (required but with --case)")
+  p.add_argument("--case", choices=CASES, help=argparse.SUPPRESS)  # one case, row to stdout
+  return p
+
+
+def main(argv=None) -> int:
+  p = _parser()
+  argv = sys.argv[1:] if argv is None else list(argv)
+  args = p.parse_args(argv)
+  if args.case is None and args.out is None:
+    p.error("--out is required")
+  if args.out and (problem := provenance.output_problem(args.out)):
+    p.error(f"--out {args.out}: {problem}")
+  if args.repeats < 1:
+    p.error(f"--repeats must be at least 1, got {args.repeats}")
+  if args.agents:
+    try:
+      agent_file.read(args.agents)
+    except (FileNotFoundError, ValueError) as e:
+      p.error(f"--agents: {e}")
+  protocol = PROTOCOLS["small" if args.small else "paper"]
+  if part_named(protocol, args.part) is None:
+    p.error(f"--part: {args.part} names no part of the {protocol['name']} protocol")
+  if args.case is not None:
+    # As a Table I part: every compile goes through jax's persistent cache (a fresh one).
+    jax.config.update("jax_compilation_cache_dir", tempfile.mkdtemp(prefix="rsdrl-jax-cache-"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    print(json.dumps(measure(args.case, args)), flush=True)
+    return 0
+  sub = [a for a in argv if a not in ("--cases", *CASES)]  # each case in its own process
+  rows = []
+  for case in args.cases:
+    rows.append(_in_subprocess(case, sub))
+    print(json.dumps(rows[-1]), flush=True)
+    payload = {"machine": machine_info(), "args": vars(args), "rows": rows}
+    provenance.write_atomic(args.out, json.dumps(payload, indent=1) + "\n")
+  return 0 if all("error" not in r for r in rows) else 1
+
+
+if __name__ == "__main__":
+  sys.exit(main())
