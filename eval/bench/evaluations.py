@@ -84,26 +84,49 @@ def with_kept_agents(state, path):
   return state.replace(seeds=state.seeds.replace(agent=agent))
 
 
-def measure(protocol: dict, part_name: str, args) -> dict:
+def part_trainer(protocol: dict, part_name: str, agents=None, eval_steps=None):
+  """(config, trainer, initial state) of a Table I part as its run builds them, the state's
+  agents those of the kept-agents file ``agents`` where given."""
   part = part_named(protocol, part_name)
   if part is None:
     raise ValueError(f"{part_name!r} names no part of the {protocol['name']} protocol")
   config = make_config(protocol, part)
-  if args.eval_steps is not None:
-    config = config.replace(eval_steps=args.eval_steps)
-
-  def timed(fn, *fn_args):
-    return _timed(fn, fn_args, args.repeats, args.profile, config.eval_steps)
-
+  if eval_steps is not None:
+    config = config.replace(eval_steps=eval_steps)
   keys = {**dict(config.env_overrides), "obs": config.obs}
   env = envs.make(config.env, keys)
   eval_env = envs.make(config.env, keys, held_out=True)
   val_env = envs.make(config.env, keys, validation=True)
   trainer = make_train(config, env, eval_env=eval_env, val_env=val_env)
   state = trainer.init(jax.random.PRNGKey(config.seed))
+  if agents:
+    state = with_kept_agents(state, agents)
+  return config, trainer, jax.block_until_ready(state)
+
+
+def check_args(p: argparse.ArgumentParser, args, out_required: bool = True) -> dict:
+  """The argument checks both evaluation benches share, before anything compiles; returns
+  the protocol."""
+  if out_required and args.out is None:
+    p.error("--out is required")
+  if args.out and (problem := provenance.output_problem(args.out)):
+    p.error(f"--out {args.out}: {problem}")
+  if args.repeats < 1:
+    p.error(f"--repeats must be at least 1, got {args.repeats}")
   if args.agents:
-    state = with_kept_agents(state, args.agents)
-  state = jax.block_until_ready(state)
+    try:
+      agent_file.read(args.agents)
+    except (FileNotFoundError, ValueError) as e:
+      p.error(f"--agents: {e}")
+  return PROTOCOLS["small" if args.small else "paper"]
+
+
+def measure(protocol: dict, part_name: str, args) -> dict:
+  config, trainer, state = part_trainer(protocol, part_name, args.agents, args.eval_steps)
+
+  def timed(fn, *fn_args):
+    return _timed(fn, fn_args, args.repeats, args.profile, config.eval_steps)
+
   key = jax.random.PRNGKey(1)
   row = {
     "part": part_name,
@@ -135,22 +158,13 @@ def main(argv=None) -> int:
   p.add_argument("--profile", type=int, default=0, help="trace this many more calls of each")
   p.add_argument("--agents", help="a kept-agents file whose final agents drive (default: init)")
   p.add_argument("--small", action="store_true", help="the small protocol (CPU check)")
-  p.add_argument("--out", required=True, help="the JSON to write")
+  p.add_argument("--out", help="the JSON to write (required)")
   args = p.parse_args(argv)
-  if problem := provenance.output_problem(args.out):
-    p.error(f"--out {args.out}: {problem}")
-  if args.repeats < 1:
-    p.error(f"--repeats must be at least 1, got {args.repeats}")
+  protocol = check_args(p, args)
   if args.eval_steps is not None and args.eval_steps < 1:
     p.error(f"--eval-steps must be at least 1, got {args.eval_steps}")
   if args.profile < 0:
     p.error(f"--profile must be 0 (none) or a number of calls to trace, got {args.profile}")
-  if args.agents:
-    try:
-      agent_file.read(args.agents)
-    except (FileNotFoundError, ValueError) as e:
-      p.error(f"--agents: {e}")
-  protocol = PROTOCOLS["small" if args.small else "paper"]
   if bad := [n for n in args.parts if part_named(protocol, n) is None]:
     p.error(f"--parts: {', '.join(bad)} name no part of the {protocol['name']} protocol")
   rows = []

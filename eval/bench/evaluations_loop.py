@@ -22,15 +22,13 @@ import time
 import jax
 import numpy as np
 
-import envs  # first: its quiet mjx import (envs/brax_compat.py)
+import envs  # noqa: F401 - first: its quiet mjx import (envs/brax_compat.py)
 from eval import provenance
 from eval.bench.common import machine_info
-from eval.bench.evaluations import with_kept_agents
-from eval.table.protocol import PROTOCOLS, make_config, part_named
-from rsdrl import agent_file
+from eval.bench.evaluations import check_args, part_trainer, with_kept_agents
+from eval.table.protocol import PROTOCOLS, part_named
 from rsdrl import ahead as ahead_lib
 from rsdrl.compile_events import compile_seconds
-from rsdrl.trainer import make_train
 
 CASES = ("idle", "ahead", "after_chunks", "cached")
 
@@ -70,17 +68,9 @@ def _train_while(trainer, state, busy):
 def measure(case: str, args) -> dict:
   """One case's row, in this process (fresh: nothing compiled yet, an empty persistent cache)."""
   protocol = PROTOCOLS["small" if args.small else "paper"]
-  config = make_config(protocol, part_named(protocol, args.part))
-  keys = {**dict(config.env_overrides), "obs": config.obs}
-  env = envs.make(config.env, keys)
-  eval_env = envs.make(config.env, keys, held_out=True)
-  val_env = envs.make(config.env, keys, validation=True)
-  trainer = make_train(config, env, eval_env=eval_env, val_env=val_env)
+  config, trainer, state = part_trainer(protocol, args.part, args.agents)
   if trainer.evaluations is None:
     raise ValueError(f"{args.part}: its evaluations and validations are two programs, not one")
-  state = trainer.init(jax.random.PRNGKey(config.seed))
-  if args.agents:
-    state = with_kept_agents(state, args.agents)
   key, row = jax.random.PRNGKey(1), {"case": case}
   if case in ("idle", "after_chunks"):
     t = time.perf_counter()
@@ -133,18 +123,7 @@ def main(argv=None) -> int:
   p = _parser()
   argv = sys.argv[1:] if argv is None else list(argv)
   args = p.parse_args(argv)
-  if args.case is None and args.out is None:
-    p.error("--out is required")
-  if args.out and (problem := provenance.output_problem(args.out)):
-    p.error(f"--out {args.out}: {problem}")
-  if args.repeats < 1:
-    p.error(f"--repeats must be at least 1, got {args.repeats}")
-  if args.agents:
-    try:
-      agent_file.read(args.agents)
-    except (FileNotFoundError, ValueError) as e:
-      p.error(f"--agents: {e}")
-  protocol = PROTOCOLS["small" if args.small else "paper"]
+  protocol = check_args(p, args, out_required=args.case is None)
   if part_named(protocol, args.part) is None:
     p.error(f"--part: {args.part} names no part of the {protocol['name']} protocol")
   if args.case is not None:
