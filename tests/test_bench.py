@@ -8,6 +8,7 @@ import time
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import pytest
 
 from eval.bench import __main__ as bench
@@ -532,3 +533,41 @@ def test_evaluations_loop_bench_runs_each_case_in_its_own_process(tmp_path, monk
   assert cmds == [[*argv, "--case", "idle"], [*argv, "--case", "cached"]]
   rows = json.loads(out.read_text())["rows"]
   assert rows == [{"case": "idle", "call_s": 1.5}, {"case": "cached", "error": "exit 1"}]
+
+
+def test_kept_agents_fill_every_seed_of_a_bench_state(tmp_path):
+  """eval.bench.evaluations.with_kept_agents: seed i drives the file's seed i modulo its seeds,
+  on the state's own sharding (so a program compiled for the state serves it), and an array of
+  another shape is refused by name."""
+  from flax import serialization, struct
+
+  from eval.bench.evaluations import with_kept_agents
+  from rsdrl import agent_file
+
+  @struct.dataclass
+  class Seeds:
+    agent: dict
+
+  @struct.dataclass
+  class State:
+    seeds: Seeds
+
+  state = State(Seeds({"actor_params": {"w": jnp.zeros((3, 2))}, "step": jnp.zeros(3, jnp.int32)}))
+  state = jax.device_put(state, jax.devices()[0])
+  kept = {"actor_params": {"w": np.array([[1.0, 2.0], [3.0, 4.0]])}, "step": np.array([5, 6])}
+  path = tmp_path / "k.msgpack"
+  payload = {"format": agent_file.FORMAT, "config": "{}", "sets": {"final": kept}}
+  path.write_bytes(serialization.msgpack_serialize(payload))
+  new = with_kept_agents(state, path)
+  w = new.seeds.agent["actor_params"]["w"]
+  np.testing.assert_array_equal(w, [[1.0, 2.0], [3.0, 4.0], [1.0, 2.0]])
+  assert new.seeds.agent["step"].dtype == jnp.int32 and new.seeds.agent["step"].tolist() == [
+    5,
+    6,
+    5,
+  ]
+  assert w.committed and w.sharding == state.seeds.agent["actor_params"]["w"].sharding
+  kept["actor_params"]["w"] = np.ones((2, 5))
+  path.write_bytes(serialization.msgpack_serialize(payload))
+  with pytest.raises(ValueError, match=r"k.msgpack: a kept array of shape \(3, 5\)"):
+    with_kept_agents(state, path)

@@ -67,7 +67,9 @@ def _pick(path, x, ref, num_seeds: int):
   x = np.asarray(x)[np.arange(num_seeds) % np.shape(x)[0]]
   if x.shape != ref.shape:
     raise ValueError(f"{path}: a kept array of shape {x.shape} where the part has {ref.shape}")
-  return jnp.asarray(x, ref.dtype)
+  # On the reference's devices and sharding, committed as a trainer's state is: a program
+  # compiled for the state then serves the state with these agents.
+  return jax.device_put(jnp.asarray(x, ref.dtype), ref.sharding)
 
 
 def with_kept_agents(state, path):
