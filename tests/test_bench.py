@@ -512,27 +512,34 @@ def test_compile_bench_refuses_a_bad_part_and_records_a_flag_set_xla_rejects(
 
 def test_evaluations_loop_bench_runs_each_case_in_its_own_process(tmp_path, monkeypatch):
   """Each case of eval.bench.evaluations_loop runs in a fresh process with the same arguments,
-  one case each; a case that fails is a row naming its exit, and the command then fails."""
+  one case each, and its XLA flags added to the environment's; a case that fails is a row
+  naming its exit, and the command then fails."""
   from eval.bench import evaluations_loop as loop_bench
   from eval.bench import plan as bench_plan
 
-  cmds, real_run = [], subprocess.run
+  cmds, flags, real_run = [], [], subprocess.run
 
   def fake_run(cmd, **kw):
     if "eval.bench.evaluations_loop" not in cmd:  # the provenance's own commands (git)
       return real_run(cmd, **kw)
     cmds.append(cmd[cmd.index("eval.bench.evaluations_loop") + 1 :])
+    flags.append(kw["env"]["XLA_FLAGS"])
     case = cmd[-1]
-    out = "" if case == "cached" else f'noise\n{{"case": "{case}", "call_s": 1.5}}\n'
-    return subprocess.CompletedProcess(cmd, 1 if case == "cached" else 0, stdout=out)
+    out = "" if case == "graphs_all" else f'noise\n{{"case": "{case}", "call_s": 1.5}}\n'
+    return subprocess.CompletedProcess(cmd, 1 if case == "graphs_all" else 0, stdout=out)
 
   monkeypatch.setattr(loop_bench.subprocess, "run", fake_run)
+  monkeypatch.setenv("XLA_FLAGS", "--xla_mine")
   out = tmp_path / "l.json"
   argv = bench_plan.PARTS["evaluations_loop"][2] + ["--out", str(out)]
-  assert loop_bench.main(argv + ["--cases", "idle", "cached"]) == 1
-  assert cmds == [[*argv, "--case", "idle"], [*argv, "--case", "cached"]]
+  assert loop_bench.main(argv + ["--cases", "idle", "graphs_all"]) == 1
+  assert cmds == [[*argv, "--case", "idle"], [*argv, "--case", "graphs_all"]]
+  assert flags[0] == "--xla_mine" and flags[1].startswith("--xla_mine --xla_gpu_enable_command")
+  assert "WHILE,CONDITIONAL" in flags[1]
   rows = json.loads(out.read_text())["rows"]
-  assert rows == [{"case": "idle", "call_s": 1.5}, {"case": "cached", "error": "exit 1"}]
+  assert rows[0] == {"case": "idle", "call_s": 1.5, "xla_flags": "--xla_mine"}
+  assert rows[1]["error"] == "exit 1" and rows[1]["xla_flags"] == flags[1]
+  assert bench_plan.PARTS["evaluations_graphs"][2][-3:] == ["idle", "graphs_all", "graphs_off"]
 
 
 def test_kept_agents_fill_every_seed_of_a_bench_state(tmp_path):

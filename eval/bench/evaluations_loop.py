@@ -2,8 +2,9 @@
 on an idle device (``idle``, as ``eval.bench.evaluations``), compiled ahead in a thread while the
 main thread runs training chunks (``ahead``, as ``rsdrl.loop``), compiled on an idle device but
 called right after training chunks (``after_chunks``), and loaded from jax's persistent
-compilation cache (``cached``, as ``eval.table``'s parts). Each case runs in a fresh process
-with an empty persistent cache, so none reuses another's compile.
+compilation cache (``cached``, as ``eval.table``'s parts); ``--cases graphs_all graphs_off``:
+compiled on an idle device under other XLA flags (``FLAGS``). Each case runs in a fresh
+process with an empty persistent cache, so none reuses another's compile.
 
     python -m eval.bench.evaluations_loop --agents docs/results/table1/agents/sac-fusion.s0.msgpack \\
       --out docs/results/bench_gpu_evaluations_loop.json
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -30,7 +32,16 @@ from eval.table.protocol import PROTOCOLS, part_named
 from rsdrl import ahead as ahead_lib
 from rsdrl.compile_events import compile_seconds
 
-CASES = ("idle", "ahead", "after_chunks", "cached")
+# The ways the loop gets its program, then ``idle`` under other XLA flags (added to the
+# environment's XLA_FLAGS): every command type in CUDA graphs, the rollout's while loops and
+# conds included (a step is about 2,400 small kernels, launch-bound), and graphs off.
+PROVENANCE = ("idle", "ahead", "after_chunks", "cached")
+FLAGS = {
+  "graphs_all": "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,"
+  "WHILE,CONDITIONAL,DYNAMIC_SLICE_FUSION --xla_gpu_graph_min_graph_size=1",
+  "graphs_off": "--xla_gpu_enable_command_buffer=",
+}
+CASES = (*PROVENANCE, *FLAGS)
 
 
 def _calls(call, repeats: int) -> dict:
@@ -72,7 +83,7 @@ def measure(case: str, args) -> dict:
   if trainer.evaluations is None:
     raise ValueError(f"{args.part}: its evaluations and validations are two programs, not one")
   key, row = jax.random.PRNGKey(1), {"case": case}
-  if case in ("idle", "after_chunks"):
+  if case in ("idle", "after_chunks", *FLAGS):
     t = time.perf_counter()
     trainer.evaluations.lower(state, key).compile()  # jit keeps it for the calls
     row["compile_s"] = time.perf_counter() - t
@@ -100,17 +111,19 @@ def measure(case: str, args) -> dict:
 def _in_subprocess(case: str, argv: list[str]) -> dict:
   """``case``'s row from a fresh process (its own compiles and persistent cache)."""
   cmd = [sys.executable, "-m", "eval.bench.evaluations_loop", *argv, "--case", case]
-  done = subprocess.run(cmd, stdout=subprocess.PIPE, text=True)
+  flags = " ".join(f for f in (os.environ.get("XLA_FLAGS", ""), FLAGS.get(case, "")) if f)
+  env = {**os.environ, "XLA_FLAGS": flags}
+  done = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, env=env)
   lines = done.stdout.strip().splitlines()
   if done.returncode != 0 or not lines:
-    return {"case": case, "error": f"exit {done.returncode}"}
-  return json.loads(lines[-1])
+    return {"case": case, "xla_flags": flags, "error": f"exit {done.returncode}"}
+  return {**json.loads(lines[-1]), "xla_flags": flags}
 
 
 def _parser() -> argparse.ArgumentParser:
   p = argparse.ArgumentParser(prog="python -m eval.bench.evaluations_loop", description=__doc__)
   p.add_argument("--part", default="sac-fusion-layoutsrandom.s0-2", help="a Table I part")
-  p.add_argument("--cases", nargs="+", choices=CASES, default=list(CASES))
+  p.add_argument("--cases", nargs="+", choices=CASES, default=list(PROVENANCE))
   p.add_argument("--repeats", type=int, default=2, help="timed calls after the first")
   p.add_argument("--agents", help="a kept-agents file whose final agents drive (default: init)")
   p.add_argument("--small", action="store_true", help="the small protocol (CPU check)")
