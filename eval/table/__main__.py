@@ -70,8 +70,8 @@ def _parser() -> argparse.ArgumentParser:
   parser.add_argument(
     "--no-compile-ahead",
     action="store_true",
-    help="compile the evaluations and the scoring when first called, not in threads while the "
-    "part trains (rsdrl.ahead; the default off a CPU)",
+    help="compile a part's first chunk, evaluations and scoring when first called, not in "
+    "threads beside its init and training (rsdrl.ahead; the default off a CPU)",
   )
   parser.add_argument(
     "--rescore",
