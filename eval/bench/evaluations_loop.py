@@ -34,7 +34,7 @@ from rsdrl.compile_events import compile_seconds
 
 # The ways the loop gets its program, then ``idle`` under other XLA flags (added to the
 # environment's XLA_FLAGS): every command type in CUDA graphs, the rollout's while loops and
-# conds included (a step is about 2,400 small kernels, launch-bound), and graphs off.
+# conds included (a rollout step is many small kernels, docs/perf_notes.md), and graphs off.
 PROVENANCE = ("idle", "ahead", "after_chunks", "cached")
 FLAGS = {
   "graphs_all": "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,"
