@@ -356,11 +356,11 @@ class _Run:
     due = evaluations_lib.programs(self.trainer, due_eval, due_val)
     report = None if self.ahead is None else self.ahead.wait_timed(*due)
     first = report is not None and self.ahead_report is None and bool(due)
-    with compile_seconds() if first else nullcontext({}) as compiled:
+    with compile_seconds() as compiled:
+      t0 = time.perf_counter()
       key = self.eval_key  # a validation alone leaves the key stream where it is
       if due_eval:
         self.eval_key, key = jax.random.split(self.eval_key)
-      t0 = time.perf_counter()
       evaluated, validated = evaluations_lib.run_due(
         self.trainer, self.state, key, due_eval, due_val, self.throughput.timed
       )
@@ -372,6 +372,8 @@ class _Run:
         with self.throughput.timed("val_best"):
           self.val_best.update(validated, self.state.seeds.agent, env_steps)
         record.update(eval_record(validated, "val"))
+    if due:  # the seconds of jax's compile stages meanwhile (other threads' count too)
+      record["perf/evaluations_compile_s"] = float(sum(compiled.values()))
     if first:
       report["first_call_compile_s"] = {k: round(v, 3) for k, v in compiled.items()}
       self.ahead_report = report

@@ -158,6 +158,12 @@ def test_short_run_outputs_resume_and_refusals(tmp_path, capsys, caplog):
     assert key in last and np.isfinite(last[key]), key
   # The seconds of each epoch's evaluations, only where some fell due.
   assert ["perf/evaluations_s" in r for r in records] == [False, True, False, True]
+  # The compile seconds inside them: the validation's first call (epoch 2), the evaluation's
+  # first (epoch 4, with the second validation).
+  compiled = [r.get("perf/evaluations_compile_s") for r in records]
+  assert compiled[0] is None and compiled[2] is None
+  for i in (1, 3):
+    assert 0 < compiled[i] <= records[i]["perf/evaluations_s"], (i, compiled)
   assert any(p.name.startswith("events.out.tfevents") for p in (run / "tb").iterdir())
   assert checkpoint.steps(run) == [640, 320]
   perf = json.loads((run / "perf.json").read_text())
