@@ -24,7 +24,7 @@ from typing import Any
 
 ALGOS = ("sac", "ddpg")
 COMPUTE_DTYPES = ("float32", "bfloat16")
-CONV_IMPLS = ("lax", "patches")
+CONV_IMPLS = ("lax", "patches", "rows")
 
 # Keys that may change between a checkpoint and its resume: budgets, logging, bookkeeping.
 RESUMABLE_KEYS = frozenset(
@@ -138,8 +138,9 @@ class Config:
   flat_optimizer: bool = _key(False, "Adam on one flat vector per network (optax.flatten)")
   conv_impl: str = _key(
     "lax",
-    "conv arithmetic: lax (lax.conv_general_dilated) or patches (strided slices and one matrix "
-    "product, which a vmap over seeds or critics batches as a GEMM, not a grouped conv)",
+    "conv arithmetic: lax (lax.conv_general_dilated), patches (strided slices and one matrix "
+    "product, which a vmap over seeds or critics batches as a GEMM, not a grouped conv) or rows "
+    "(patches with the slices along the width only, for convs of row stride 1)",
     choices=CONV_IMPLS,
   )
 

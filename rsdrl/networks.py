@@ -30,6 +30,9 @@ Speed options (``rsdrl.agent_lib.LearnerOptions``), none of which changes the fu
   ``nn.Conv`` module and params. Under ``jax.vmap`` over seeds (or the fused critics) the
   kernel's batch axis is a dot batch dimension, a batched GEMM, where a vmapped conv is a
   grouped convolution (``feature_group_count`` = the vmapped size).
+* ``conv_impl="rows"``: ``conv_rows``, patches whose slices run along the width only (a third
+  of the copies of a 3x3 conv's input) for the convs of row stride 1, ``conv_patches`` for the
+  others; batched over seeds as ``patches`` is.
 """
 
 from __future__ import annotations

@@ -220,12 +220,12 @@ def test_bf16_compute_keeps_float32_params_and_is_close_to_float32():
     assert 0 < rel < 3e-2, rel
 
 
-def _conv_pair(features, kernel, strides, dtype, **kw):
-  """The flax conv and its ``conv_impl="patches"`` twin, same settings."""
+def _conv_pair(features, kernel, strides, dtype, impl="patches", **kw):
+  """The flax conv and its ``conv_impl=impl`` twin, same settings."""
   kw = dict(padding="SAME", dtype=dtype, param_dtype=jnp.float32) | kw
   return (
     nn.Conv(features, kernel, strides=strides, **kw),
-    conv.conv_module("patches")(features, kernel, strides=strides, **kw),
+    conv.conv_module(impl)(features, kernel, strides=strides, **kw),
   )
 
 
@@ -255,11 +255,12 @@ def _outputs_and_grads(mods, params, x, cot):
   return jax.jit(lambda p, x: [run(m, p, x) for m in mods])(params, x)
 
 
+@pytest.mark.parametrize("impl", ["patches", "rows"])
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
 @pytest.mark.parametrize("size", [7, 8])
 @pytest.mark.parametrize("kernel,strides", [((3, 3), 1), ((3, 3), 2), ((1, 1), 2)])
-def test_conv_patches_matches_flax_conv_forward_and_backward(kernel, strides, size, dtype):
-  mods = _conv_pair(5, kernel, strides, dtype)
+def test_conv_patches_matches_flax_conv_forward_and_backward(kernel, strides, size, dtype, impl):
+  mods = _conv_pair(5, kernel, strides, dtype, impl)
   x = jax.random.normal(jax.random.PRNGKey(0), (2, size, size, 3))
   params = mods[0].init(jax.random.PRNGKey(1), x)
   # A drop-in: the same param names, shapes and initial values for the same key.
@@ -270,9 +271,12 @@ def test_conv_patches_matches_flax_conv_forward_and_backward(kernel, strides, si
   _assert_close(grads_patches, grads_lax, dtype)  # kernel, bias and input
 
 
+@pytest.mark.parametrize("impl,strides", [("patches", (2, 1)), ("rows", (1, 2))])
 @pytest.mark.parametrize("padding,dilation", [("VALID", 1), ("SAME", 2), (((2, 0), (1, 3)), 1)])
-def test_conv_patches_matches_flax_conv_other_paddings(padding, dilation):
-  mods = _conv_pair(4, (3, 2), (2, 1), jnp.float32, padding=padding, kernel_dilation=dilation)
+def test_conv_patches_matches_flax_conv_other_paddings(padding, dilation, impl, strides):
+  mods = _conv_pair(
+    4, (3, 2), strides, jnp.float32, impl, padding=padding, kernel_dilation=dilation
+  )
   x = jax.random.normal(jax.random.PRNGKey(0), (2, 9, 6, 3))
   params = mods[0].init(jax.random.PRNGKey(1), x)
   out_lax, out_patches = jax.jit(lambda p: [m.apply(p, x) for m in mods])(params)
@@ -303,15 +307,17 @@ def _stablehlo_convs(fn, *args):
   return groups, text
 
 
+@pytest.mark.parametrize("impl,strides", [("patches", 2), ("rows", 1)])
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
-def test_vmapped_patches_conv_over_seeds_is_a_batched_matmul(dtype):
+def test_vmapped_patches_conv_over_seeds_is_a_batched_matmul(dtype, impl, strides):
   """Over 3 seeds' params (jax.vmap, as the trainer runs seeds): the vmapped flax conv's values
   and grads, with no grouped convolution in the lowered program, forward or backward."""
   seeds = 3
-  mods = _conv_pair(6, (3, 3), 2, dtype)
+  mods = _conv_pair(6, (3, 3), strides, dtype, impl)
   x = jax.random.normal(jax.random.PRNGKey(0), (seeds, 2, 7, 7, 4))
   params = jax.vmap(mods[0].init)(jax.random.split(jax.random.PRNGKey(1), seeds), x)
-  cot = jax.random.normal(jax.random.PRNGKey(2), (seeds, 2, 4, 4, 6))
+  out_shape = jax.eval_shape(jax.vmap(mods[0].apply), params, x).shape
+  cot = jax.random.normal(jax.random.PRNGKey(2), out_shape)
 
   def vmapped(mod):
     def run(params, x, cot):
@@ -342,12 +348,14 @@ def test_encoder_conv_impl_patches_gives_the_flax_conv_features(mode, dtype):
     networks.FusionEncoder(
       obs_mode=mode, block_channels=(4, 8), block_strides=(2, 2), dtype=dtype, conv_impl=impl
     )
-    for impl in ("lax", "patches")
+    for impl in ("lax", "patches", "rows")
   ]
   params = jit_once(encoders[0].init)(jax.random.PRNGKey(1), obs)
   _assert_same_tree(jit_once(encoders[1].init)(jax.random.PRNGKey(1), obs), params)
-  f_lax, f_patches = jax.jit(lambda p: [e.apply(p, obs) for e in encoders])(params)
+  _assert_same_tree(jit_once(encoders[2].init)(jax.random.PRNGKey(1), obs), params)
+  f_lax, f_patches, f_rows = jax.jit(lambda p: [e.apply(p, obs) for e in encoders])(params)
   _assert_close(f_patches, f_lax, jnp.dtype(dtype))
+  _assert_close(f_rows, f_lax, jnp.dtype(dtype))
 
 
 def test_conv_impl_is_a_checked_config_key():

@@ -109,6 +109,14 @@ PARTS = {
     + ["--profile", "10"],
     150,
   ),
+  # The rows convs (slices along the width only) against patches: one seed and 3 vmapped seeds
+  # of the Table I SAC update, and one seed at 3x the batch.
+  "seeds_rows": (
+    "bench_gpu_seeds_32px_rows.json",
+    "eval.bench.seeds",
+    ["--algos", "sac", "--conv-impls", "patches", "rows", "--updates", "100", "--repeats", "3"],
+    200,
+  ),
   # A part's periodic evaluations, one seed and three: the held-out evaluation and the
   # validation as one rollout and as two, 50 env steps a call, timed and traced
   # (eval/bench/evaluations.py).
