@@ -96,7 +96,7 @@ PARTS = {
   "seeds_32px": (
     "bench_gpu_seeds_32px.json",
     "eval.bench.seeds",
-    ["--algos", "sac", "ddpg"],
+    ["--algos", "sac", "ddpg", "--conv-impls", "lax", "patches"],
     420,
   ),
   # Where the seeds' time goes under patches convs: the four timings above with a trace of 10
