@@ -529,17 +529,20 @@ def test_evaluations_loop_bench_runs_each_case_in_its_own_process(tmp_path, monk
     return subprocess.CompletedProcess(cmd, 1 if case == "graphs_all" else 0, stdout=out)
 
   monkeypatch.setattr(loop_bench.subprocess, "run", fake_run)
+  jax.devices()  # the backend up first: it would read the made-up flag below and abort
   monkeypatch.setenv("XLA_FLAGS", "--xla_mine")
   out = tmp_path / "l.json"
   argv = bench_plan.PARTS["evaluations_loop"][2] + ["--out", str(out)]
-  assert loop_bench.main(argv + ["--cases", "idle", "graphs_all"]) == 1
-  assert cmds == [[*argv, "--case", "idle"], [*argv, "--case", "graphs_all"]]
+  assert loop_bench.main(argv + ["--cases", "idle", "graphs_all", "ahead_autotune0"]) == 1
+  assert cmds == [[*argv, "--case", c] for c in ("idle", "graphs_all", "ahead_autotune0")]
   assert flags[0] == "--xla_mine" and flags[1].startswith("--xla_mine --xla_gpu_enable_command")
   assert "WHILE,CONDITIONAL" in flags[1]
+  assert flags[2] == "--xla_mine --xla_gpu_autotune_level=0"
   rows = json.loads(out.read_text())["rows"]
   assert rows[0] == {"case": "idle", "call_s": 1.5, "xla_flags": "--xla_mine"}
   assert rows[1]["error"] == "exit 1" and rows[1]["xla_flags"] == flags[1]
-  assert bench_plan.PARTS["evaluations_graphs"][2][-3:] == ["idle", "graphs_all", "graphs_off"]
+  graphs = ["idle", "graphs_all", "graphs_off", "ahead_autotune0"]
+  assert bench_plan.PARTS["evaluations_graphs"][2][-4:] == graphs
 
 
 def test_kept_agents_fill_every_seed_of_a_bench_state(tmp_path):

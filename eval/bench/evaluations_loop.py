@@ -2,9 +2,10 @@
 on an idle device (``idle``, as ``eval.bench.evaluations``), compiled ahead in a thread while the
 main thread runs training chunks (``ahead``, as ``rsdrl.loop``), compiled on an idle device but
 called right after training chunks (``after_chunks``), and loaded from jax's persistent
-compilation cache (``cached``, as ``eval.table``'s parts); ``--cases graphs_all graphs_off``:
-compiled on an idle device under other XLA flags (``FLAGS``). Each case runs in a fresh
-process with an empty persistent cache, so none reuses another's compile.
+compilation cache (``cached``, as ``eval.table``'s parts); ``--cases graphs_all graphs_off
+ahead_autotune0``: under other XLA flags (``FLAGS``: CUDA graphs over every command or none,
+autotuning off). Each case runs in a fresh process with an empty persistent cache, so none
+reuses another's compile.
 
     python -m eval.bench.evaluations_loop --agents docs/results/table1/agents/sac-fusion.s0.msgpack \\
       --out docs/results/bench_gpu_evaluations_loop.json
@@ -32,14 +33,22 @@ from eval.table.protocol import PROTOCOLS, part_named
 from rsdrl import ahead as ahead_lib
 from rsdrl.compile_events import compile_seconds
 
-# The ways the loop gets its program, then ``idle`` under other XLA flags (added to the
-# environment's XLA_FLAGS): every command type in CUDA graphs, the rollout's while loops and
-# conds included (a rollout step is many small kernels, docs/perf_notes.md), and graphs off.
+# The ways the loop gets its program, then cases under other XLA flags (added to the
+# environment's XLA_FLAGS), each with the way it gets its program: ``idle`` with every command
+# type in CUDA graphs, the rollout's while loops and conds included (a rollout step is many
+# small kernels, docs/perf_notes.md), and with graphs off; ``ahead`` with XLA's autotuning off
+# (whether timing kernels on a card busy training picks slow ones).
 PROVENANCE = ("idle", "ahead", "after_chunks", "cached")
 FLAGS = {
-  "graphs_all": "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,"
-  "WHILE,CONDITIONAL,DYNAMIC_SLICE_FUSION --xla_gpu_graph_min_graph_size=1",
-  "graphs_off": "--xla_gpu_enable_command_buffer=",
+  "graphs_all": (
+    "idle",
+    (
+      "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,"
+      "WHILE,CONDITIONAL,DYNAMIC_SLICE_FUSION --xla_gpu_graph_min_graph_size=1"
+    ),
+  ),
+  "graphs_off": ("idle", "--xla_gpu_enable_command_buffer="),
+  "ahead_autotune0": ("ahead", "--xla_gpu_autotune_level=0"),
 }
 CASES = (*PROVENANCE, *FLAGS)
 
@@ -83,7 +92,8 @@ def measure(case: str, args) -> dict:
   if trainer.evaluations is None:
     raise ValueError(f"{args.part}: its evaluations and validations are two programs, not one")
   key, row = jax.random.PRNGKey(1), {"case": case}
-  if case in ("idle", "after_chunks", *FLAGS):
+  case = FLAGS[case][0] if case in FLAGS else case  # how it gets its program
+  if case in ("idle", "after_chunks"):
     t = time.perf_counter()
     trainer.evaluations.lower(state, key).compile()  # jit keeps it for the calls
     row["compile_s"] = time.perf_counter() - t
@@ -111,7 +121,8 @@ def measure(case: str, args) -> dict:
 def _in_subprocess(case: str, argv: list[str]) -> dict:
   """``case``'s row from a fresh process (its own compiles and persistent cache)."""
   cmd = [sys.executable, "-m", "eval.bench.evaluations_loop", *argv, "--case", case]
-  flags = " ".join(f for f in (os.environ.get("XLA_FLAGS", ""), FLAGS.get(case, "")) if f)
+  extra = FLAGS[case][1] if case in FLAGS else ""
+  flags = " ".join(f for f in (os.environ.get("XLA_FLAGS", ""), extra) if f)
   env = {**os.environ, "XLA_FLAGS": flags}
   done = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, env=env)
   lines = done.stdout.strip().splitlines()

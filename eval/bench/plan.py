@@ -144,13 +144,14 @@ PARTS = {
     480,
   ),
   # The same call compiled on an idle card with every XLA command type in CUDA graphs (the
-  # rollout's while loops too), and with graphs off: what launching its kernels costs.
+  # rollout's while loops too), and with graphs off: what launching its kernels costs; and
+  # compiled ahead while chunks train with XLA's autotuning off.
   "evaluations_graphs": (
     "bench_gpu_evaluations_graphs.json",
     "eval.bench.evaluations_loop",
     ["--agents", "docs/results/table1/agents/sac-fusion.s0.msgpack", "--repeats", "2"]
-    + ["--cases", "idle", "graphs_all", "graphs_off"],
-    300,
+    + ["--cases", "idle", "graphs_all", "graphs_off", "ahead_autotune0"],
+    400,
   ),
   # The seconds before a part's steady loop per set of XLA flags (eval/bench/compile.py), and
   # with the first chunk compiled beside the init: the Table I part's setup, its first chunk's
