@@ -126,14 +126,16 @@ def conv_rows(
   precision=None,
   preferred_element_type=None,
 ):
-  """``conv_patches`` with a third of its copies for 2-D convs of row stride 1: the window
-  slices along the width only (``kw`` copies of the input, not ``kh * kw``), one ``dot_general``
-  with the kernel's rows side by side ((kw * in, kh * out)) over every padded row, then the sum
-  of each kernel row's output shifted by its row offset. It computes ``(kh - 1) * dilation``
-  padded rows more than the output has. Other convs go to ``conv_patches``; the same arguments
-  and limits."""
+  """``conv_patches`` with a third of its copies for 2-D convs of row stride 1 that do not widen
+  (out channels <= in): the window slices along the width only (``kw`` copies of the input, not
+  ``kh * kw``), one ``dot_general`` with the kernel's rows side by side ((kw * in, kh * out))
+  over every padded row, then the sum of each kernel row's output shifted by its row offset.
+  It computes ``(kh - 1) * dilation`` padded rows more than the output has, and writes ``kh``
+  outputs per pixel, which for a widening conv cost more than the slices save. Other convs go
+  to ``conv_patches``; the same arguments and limits."""
   args = (lhs_dilation, rhs_dilation, dimension_numbers, feature_group_count, batch_group_count)
-  if lhs.ndim != 4 or tuple(window_strides)[0] != 1 or rhs.shape[0] == 1:
+  widens = rhs.shape[-1] > rhs.shape[-2]  # HWIO
+  if lhs.ndim != 4 or tuple(window_strides)[0] != 1 or rhs.shape[0] == 1 or widens:
     return conv_patches(lhs, rhs, window_strides, padding, *args, precision, preferred_element_type)
   window, dilation, strides, x, out = _padded(lhs, rhs, window_strides, padding, *args)
   (kh, kw), cin, cout = window, rhs.shape[2], rhs.shape[3]

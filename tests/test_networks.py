@@ -261,7 +261,7 @@ def _outputs_and_grads(mods, params, x, cot):
 @pytest.mark.parametrize("kernel,strides", [((3, 3), 1), ((3, 3), 2), ((1, 1), 2)])
 def test_conv_patches_matches_flax_conv_forward_and_backward(kernel, strides, size, dtype, impl):
   mods = _conv_pair(5, kernel, strides, dtype, impl)
-  x = jax.random.normal(jax.random.PRNGKey(0), (2, size, size, 3))
+  x = jax.random.normal(jax.random.PRNGKey(0), (2, size, size, 6))  # 6 -> 5: the rows path
   params = mods[0].init(jax.random.PRNGKey(1), x)
   # A drop-in: the same param names, shapes and initial values for the same key.
   _assert_same_tree(mods[1].init(jax.random.PRNGKey(1), x), params)
@@ -277,10 +277,30 @@ def test_conv_patches_matches_flax_conv_other_paddings(padding, dilation, impl, 
   mods = _conv_pair(
     4, (3, 2), strides, jnp.float32, impl, padding=padding, kernel_dilation=dilation
   )
-  x = jax.random.normal(jax.random.PRNGKey(0), (2, 9, 6, 3))
+  x = jax.random.normal(jax.random.PRNGKey(0), (2, 9, 6, 5))
   params = mods[0].init(jax.random.PRNGKey(1), x)
   out_lax, out_patches = jax.jit(lambda p: [m.apply(p, x) for m in mods])(params)
   _assert_close(out_patches, out_lax, jnp.float32)
+
+
+def test_rows_conv_slices_along_the_width_only():
+  """A 3x3 conv of row stride 1 that does not widen: three slices concatenated (patches: nine);
+  one that widens, or of row stride 2, is the patches conv."""
+
+  def concatenated(fn, x, k):
+    text = jax.jit(fn).lower(x, k).as_text()
+    return [op.count("%") for op in re.findall(r"stablehlo\.concatenate.*", text)]
+
+  def rows(stride):
+    return lambda x, k: conv.conv_rows(x, k, stride, "SAME", dimension_numbers=NHWC)
+
+  def patches(x, k):
+    return conv.conv_patches(x, k, (1, 1), "SAME", dimension_numbers=NHWC)
+
+  x, k = jnp.zeros((2, 8, 8, 4)), jnp.zeros((3, 3, 4, 4))
+  assert concatenated(rows((1, 1)), x, k) == [3] and concatenated(patches, x, k) == [9]
+  assert concatenated(rows((2, 2)), x, k) == [9]
+  assert concatenated(rows((1, 1)), x, jnp.zeros((3, 3, 4, 5))) == [9]
 
 
 def test_conv_patches_rejects_what_it_does_not_compute():
@@ -291,6 +311,9 @@ def test_conv_patches_rejects_what_it_does_not_compute():
     conv.conv_patches(x, k, (1, 1), "SAME", dimension_numbers=("NCHW", "OIHW", "NCHW"))
   with pytest.raises(ValueError, match="valid choices: lax, patches"):
     conv.conv_module("cudnn")
+
+
+NHWC = ("NHWC", "HWIO", "NHWC")
 
 
 def _stablehlo_convs(fn, *args):
@@ -314,7 +337,7 @@ def test_vmapped_patches_conv_over_seeds_is_a_batched_matmul(dtype, impl, stride
   and grads, with no grouped convolution in the lowered program, forward or backward."""
   seeds = 3
   mods = _conv_pair(6, (3, 3), strides, dtype, impl)
-  x = jax.random.normal(jax.random.PRNGKey(0), (seeds, 2, 7, 7, 4))
+  x = jax.random.normal(jax.random.PRNGKey(0), (seeds, 2, 7, 7, 6))
   params = jax.vmap(mods[0].init)(jax.random.split(jax.random.PRNGKey(1), seeds), x)
   out_shape = jax.eval_shape(jax.vmap(mods[0].apply), params, x).shape
   cot = jax.random.normal(jax.random.PRNGKey(2), out_shape)
