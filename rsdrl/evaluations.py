@@ -127,8 +127,10 @@ def make_evaluations(agent, config, sizes, eval_env, val_env, e_chunk, by_batch,
 
 def run_due(trainer, state, key, due_eval: bool, due_val: bool, timed: Callable):
   """The due evaluation and validation of ``state`` on the host: (eval metrics or None, val
-  metrics or None), in one program where the trainer has ``evaluations``. ``timed(name)``
-  times each call (``Throughput.timed``)."""
+  metrics or None), in one program where the trainer has ``evaluations``; no call where
+  neither is due. ``timed(name)`` times each call (``Throughput.timed``)."""
+  if not (due_eval or due_val):
+    return None, None
   if trainer.evaluations is not None:
     with timed("evaluate_and_validate"):
       evaluated, validated = jax.device_get(trainer.evaluations(state, key))

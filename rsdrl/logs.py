@@ -129,6 +129,7 @@ class Throughput:
     self.total_env, self.total_grad = 0, 0
     self.first_chunk_stages = {}  # the compile stages' seconds of the first chunk
     self.between_chunks = {}  # {what: seconds} of the loop's work between chunks (``timed``)
+    self.between_chunks_calls = {}  # {what: how many blocks}
 
   def add(self, seconds: float, env: int, grad: int, stages: dict | None = None) -> None:
     """One chunk of ``env`` env steps and ``grad`` gradient steps that took ``seconds``; the
@@ -145,13 +146,15 @@ class Throughput:
 
   @contextmanager
   def timed(self, what: str):
-    """Adds the block's seconds to ``what``'s in ``perf["between_chunks_s"]``."""
+    """Adds the block's seconds to ``what``'s in ``perf["between_chunks_s"]``, and one to its
+    count in ``perf["between_chunks_calls"]``."""
     start = time.perf_counter()
     try:
       yield
     finally:
       spent = time.perf_counter() - start
       self.between_chunks[what] = self.between_chunks.get(what, 0.0) + spent
+      self.between_chunks_calls[what] = self.between_chunks_calls.get(what, 0) + 1
 
   def perf(self, trainer, stopped_by) -> dict:
     """The run's throughput, the sizes it ran at and where it ran (``perf.json``)."""
@@ -174,6 +177,7 @@ class Throughput:
       # evaluations, validations and checkpoints; the rest of wall_s is the chunks' and the first
       # evaluation's wait for its programs compiled ahead (``compiled_ahead["waited_s"]``).
       "between_chunks_s": {k: round(v, 3) for k, v in sorted(self.between_chunks.items())},
+      "between_chunks_calls": dict(sorted(self.between_chunks_calls.items())),
       "env_steps": total_env,
       "grad_steps": total_grad,
       "num_envs": sizes.num_envs,

@@ -147,9 +147,13 @@ def test_loop_runs_both_in_one_program_with_the_same_records(tmp_path, monkeypat
   between = perf["between_chunks_s"]
   assert {"evaluate_and_validate", "val_best"} <= set(between)
   assert not {"evaluate", "validate"} & set(between)
+  # One call in each of the epochs where one fell due, none in the first.
+  assert perf["between_chunks_calls"]["evaluate_and_validate"] == 2
   monkeypatch.setattr(evaluations_lib, "share_one_rollout", lambda *args: False)
   apart, perf, chosen_apart = run("apart")
   assert set(perf["compiled_ahead"]["seconds"]) == {"evaluate", "validate"}
+  assert perf["between_chunks_calls"]["evaluate"] == 1
+  assert perf["between_chunks_calls"]["validate"] == 2
   assert len(apart) == len(shared)
   for got, want in zip(shared, apart):
     assert sorted(got) == sorted(want)

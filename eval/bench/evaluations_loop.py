@@ -4,8 +4,8 @@ main thread runs training chunks (``ahead``, as ``rsdrl.loop``), compiled on an 
 called right after training chunks (``after_chunks``), and loaded from jax's persistent
 compilation cache (``cached``, as ``eval.table``'s parts); ``--cases graphs_all graphs_off
 ahead_autotune0``: under other XLA flags (``FLAGS``: CUDA graphs over every command or none,
-autotuning off). Each case runs in a fresh process with an empty persistent cache, so none
-reuses another's compile.
+autotuning off); ``loop``: in the part's own training loop, evaluating every 2 epochs. Each
+case runs in a fresh process with an empty persistent cache, so none reuses another's compile.
 
     python -m eval.bench.evaluations_loop --agents docs/results/table1/agents/sac-fusion.s0.msgpack \\
       --out docs/results/bench_gpu_evaluations_loop.json
@@ -17,20 +17,25 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
+from pathlib import Path
 
 import jax
 import numpy as np
 
-import envs  # noqa: F401 - first: its quiet mjx import (envs/brax_compat.py)
+import envs  # first: its quiet mjx import (envs/brax_compat.py)
 from eval import provenance
 from eval.bench.common import machine_info
 from eval.bench.evaluations import check_args, part_trainer, with_kept_agents
-from eval.table.protocol import PROTOCOLS, part_named
+from eval.curves import read_metrics
+from eval.table.protocol import PROTOCOLS, make_config, part_named
 from rsdrl import ahead as ahead_lib
+from rsdrl import loop
 from rsdrl.compile_events import compile_seconds
 
 # The ways the loop gets its program, then cases under other XLA flags (added to the
@@ -50,7 +55,7 @@ FLAGS = {
   "graphs_off": ("idle", "--xla_gpu_enable_command_buffer="),
   "ahead_autotune0": ("ahead", "--xla_gpu_autotune_level=0"),
 }
-CASES = (*PROVENANCE, *FLAGS)
+CASES = (*PROVENANCE, *FLAGS, "loop")
 
 
 def _calls(call, repeats: int) -> dict:
@@ -118,6 +123,44 @@ def measure(case: str, args) -> dict:
   return row
 
 
+def in_loop(args) -> dict:
+  """The ``loop`` case: the part's own training loop (``rsdrl.loop.run``, its programs compiled
+  ahead as a part's are) with its evaluations every 2 epochs, stopped after
+  ``--loop-seconds``: each call's seconds and the compile seconds inside it
+  (``perf/evaluations_s``, ``perf/evaluations_compile_s``), from a freshly initialised agent."""
+  protocol = PROTOCOLS["small" if args.small else "paper"]
+  config = make_config(protocol, part_named(protocol, args.part))
+  config = config.replace(eval_every=2, val_every=2, checkpoint_every=0, progress=False)
+  keys = {**dict(config.env_overrides), "obs": config.obs}
+  made = [
+    envs.make(config.env, keys, **kw) for kw in ({}, {"held_out": True}, {"validation": True})
+  ]
+  run_dir = Path(tempfile.mkdtemp(prefix="rsdrl-loop-")) / "run"
+  timer = threading.Timer(args.loop_seconds, os.kill, (os.getpid(), signal.SIGTERM))
+  timer.start()  # the loop saves and stops after the chunk it is in
+  try:
+    result = loop.run(config, made[0], run_dir, log=_to_stderr, eval_env=made[1], val_env=made[2])
+  finally:
+    timer.cancel()
+  records = [r for r in read_metrics(run_dir / "metrics.jsonl") if "perf/evaluations_s" in r]
+  calls = [r["perf/evaluations_s"] for r in records]
+  return {
+    "case": "loop",
+    "loop_seconds": args.loop_seconds,
+    "epochs": [r["epoch"] for r in records],
+    "first_call_s": calls[0] if calls else None,
+    "call_s": float(np.median(calls[1:])) if len(calls) > 1 else None,
+    "calls": calls,
+    "calls_compile_s": [r["perf/evaluations_compile_s"] for r in records],
+    "eval/episode_length": [r.get("eval/episode_length") for r in records],
+    "compiled_ahead": result["perf"].get("compiled_ahead"),
+  }
+
+
+def _to_stderr(message: str) -> None:
+  print(message, file=sys.stderr, flush=True)  # stdout's last line is the row
+
+
 def _in_subprocess(case: str, argv: list[str]) -> dict:
   """``case``'s row from a fresh process (its own compiles and persistent cache)."""
   cmd = [sys.executable, "-m", "eval.bench.evaluations_loop", *argv, "--case", case]
@@ -137,6 +180,7 @@ def _parser() -> argparse.ArgumentParser:
   p.add_argument("--cases", nargs="+", choices=CASES, default=list(PROVENANCE))
   p.add_argument("--repeats", type=int, default=2, help="timed calls after the first")
   p.add_argument("--agents", help="a kept-agents file whose final agents drive (default: init)")
+  p.add_argument("--loop-seconds", type=float, default=120.0, help="the loop case's run")
   p.add_argument("--small", action="store_true", help="the small protocol (CPU check)")
   p.add_argument("--out", help="the JSON to write (required but with --case)")
   p.add_argument("--case", choices=CASES, help=argparse.SUPPRESS)  # one case, row to stdout
@@ -154,7 +198,8 @@ def main(argv=None) -> int:
     # As a Table I part: every compile goes through jax's persistent cache (a fresh one).
     jax.config.update("jax_compilation_cache_dir", tempfile.mkdtemp(prefix="rsdrl-jax-cache-"))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-    print(json.dumps(measure(args.case, args)), flush=True)
+    row = in_loop(args) if args.case == "loop" else measure(args.case, args)
+    print(json.dumps(row), flush=True)
     return 0
   sub = [a for a in argv if a not in ("--cases", *CASES)]  # each case in its own process
   rows = []

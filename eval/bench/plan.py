@@ -143,6 +143,14 @@ PARTS = {
     ["--agents", "docs/results/table1/agents/sac-fusion.s0.msgpack", "--repeats", "2"],
     480,
   ),
+  # The same call in the part's own training loop, evaluating every 2 epochs for 150 s: each
+  # call's seconds and the compiles inside it.
+  "evaluations_in_loop": (
+    "bench_gpu_evaluations_in_loop.json",
+    "eval.bench.evaluations_loop",
+    ["--cases", "loop", "--loop-seconds", "150"],
+    220,
+  ),
   # The same call compiled on an idle card with every XLA command type in CUDA graphs (the
   # rollout's while loops too), and with graphs off: what launching its kernels costs; and
   # compiled ahead while chunks train with XLA's autotuning off.
