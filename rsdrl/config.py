@@ -140,7 +140,8 @@ class Config:
     "lax",
     "conv arithmetic: lax (lax.conv_general_dilated), patches (strided slices and one matrix "
     "product, which a vmap over seeds or critics batches as a GEMM, not a grouped conv) or rows "
-    "(patches with the slices along the width only, for convs of row stride 1)",
+    "(patches with the slices along the width only, for convs of row stride 1 that do not "
+    "widen)",
     choices=CONV_IMPLS,
   )
 

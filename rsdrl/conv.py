@@ -1,8 +1,8 @@
 """Convolutions for the image encoder: ``conv_patches``, a conv as strided slices of the padded
 input and one ``dot_general`` with the kernel (under ``jax.vmap`` over seeds a batched GEMM,
 where a vmapped ``lax.conv_general_dilated`` is a grouped convolution); ``conv_rows``, the same
-with slices along the width only for convs of row stride 1; and ``conv_module``, ``nn.Conv``
-with any of them."""
+with slices along the width only for convs of row stride 1 that do not widen; and
+``conv_module``, ``nn.Conv`` with any of them."""
 
 from __future__ import annotations
 
