@@ -86,6 +86,14 @@ def with_kept_agents(state, path):
   return state.replace(seeds=state.seeds.replace(agent=agent))
 
 
+def part_envs(config):
+  """A part's training, held-out and validation envs, as its run builds them."""
+  keys = {**dict(config.env_overrides), "obs": config.obs}
+  return tuple(
+    envs.make(config.env, keys, **kw) for kw in ({}, {"held_out": True}, {"validation": True})
+  )
+
+
 def part_trainer(protocol: dict, part_name: str, agents=None, eval_steps=None):
   """(config, trainer, initial state) of a Table I part as its run builds them, the state's
   agents those of the kept-agents file ``agents`` where given."""
@@ -95,10 +103,7 @@ def part_trainer(protocol: dict, part_name: str, agents=None, eval_steps=None):
   config = make_config(protocol, part)
   if eval_steps is not None:
     config = config.replace(eval_steps=eval_steps)
-  keys = {**dict(config.env_overrides), "obs": config.obs}
-  env = envs.make(config.env, keys)
-  eval_env = envs.make(config.env, keys, held_out=True)
-  val_env = envs.make(config.env, keys, validation=True)
+  env, eval_env, val_env = part_envs(config)
   trainer = make_train(config, env, eval_env=eval_env, val_env=val_env)
   state = trainer.init(jax.random.PRNGKey(config.seed))
   if agents:

@@ -28,10 +28,10 @@ from pathlib import Path
 import jax
 import numpy as np
 
-import envs  # first: its quiet mjx import (envs/brax_compat.py)
+import envs  # noqa: F401 - first: its quiet mjx import (envs/brax_compat.py)
 from eval import provenance
 from eval.bench.common import machine_info
-from eval.bench.evaluations import check_args, part_trainer, with_kept_agents
+from eval.bench.evaluations import check_args, part_envs, part_trainer, with_kept_agents
 from eval.curves import read_metrics
 from eval.table.protocol import PROTOCOLS, make_config, part_named
 from rsdrl import ahead as ahead_lib
@@ -131,15 +131,12 @@ def in_loop(args) -> dict:
   protocol = PROTOCOLS["small" if args.small else "paper"]
   config = make_config(protocol, part_named(protocol, args.part))
   config = config.replace(eval_every=2, val_every=2, checkpoint_every=0, progress=False)
-  keys = {**dict(config.env_overrides), "obs": config.obs}
-  made = [
-    envs.make(config.env, keys, **kw) for kw in ({}, {"held_out": True}, {"validation": True})
-  ]
+  env, eval_env, val_env = part_envs(config)
   run_dir = Path(tempfile.mkdtemp(prefix="rsdrl-loop-")) / "run"
   timer = threading.Timer(args.loop_seconds, os.kill, (os.getpid(), signal.SIGTERM))
   timer.start()  # the loop saves and stops after the chunk it is in
   try:
-    result = loop.run(config, made[0], run_dir, log=_to_stderr, eval_env=made[1], val_env=made[2])
+    result = loop.run(config, env, run_dir, log=_to_stderr, eval_env=eval_env, val_env=val_env)
   finally:
     timer.cancel()
   records = [r for r in read_metrics(run_dir / "metrics.jsonl") if "perf/evaluations_s" in r]
