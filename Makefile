@@ -86,16 +86,18 @@ video: $(STAMP)  ## a GIF and an MP4 of a run driving a held-out route -> docs/v
 
 # make table: the parts of Table I still to do (a part whose JSON exists is skipped), then the
 # report. PART=name (repeatable via spaces) picks parts or rows; TIME_LIMIT=seconds bounds the
-# command; SMALL=1 is the tiny CPU protocol, written to a temp dir (or TABLE_OUT);
+# command, SCORE_RESERVE=seconds of it left to each part's scoring; SMALL=1 is the tiny CPU protocol, written to a temp dir (or TABLE_OUT);
 # SEEDS_PER_PART=3 trains the three seeds of an image or fusion row side by side in one part.
 PART ?=
 TIME_LIMIT ?=
+SCORE_RESERVE ?=
 SEEDS_PER_PART ?=
 SMALL ?= 0
 TABLE_OUT ?=
-table: $(STAMP)  ## Table I under the paper protocol, in parts -> docs/results/table1/: PART=... TIME_LIMIT=s SEEDS_PER_PART=n SMALL=1 TABLE_OUT=dir
+table: $(STAMP)  ## Table I under the paper protocol, in parts -> docs/results/table1/: PART=... TIME_LIMIT=s SCORE_RESERVE=s SEEDS_PER_PART=n SMALL=1 TABLE_OUT=dir
 	$(PY) -m eval.table $(if $(filter 1,$(SMALL)),--small) $(if $(TABLE_OUT),--out $(TABLE_OUT)) \
 	  $(foreach p,$(PART),--part $(p)) $(if $(TIME_LIMIT),--time-limit $(TIME_LIMIT)) \
+	  $(if $(SCORE_RESERVE),--score-reserve $(SCORE_RESERVE)) \
 	  $(if $(SEEDS_PER_PART),--seeds-per-part $(SEEDS_PER_PART))
 
 bench-env: $(STAMP)  ## env steps/s (physics, sensor, fusion) at several batch sizes -> docs/results/bench_env_<backend>.json

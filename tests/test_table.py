@@ -477,6 +477,26 @@ def test_no_compile_ahead_reaches_the_parts(tmp_path, monkeypatch):
   assert seen == [None, False]  # None: rsdrl.ahead's default (on off a CPU)
 
 
+def test_score_reserve_sets_the_parts_training_seconds(tmp_path, monkeypatch, capsys):
+  """A part trains for the time left less the scoring's reserve: by default 15% of it plus 30 s,
+  or --score-reserve's seconds; a reserve without a time limit, or not below it, is refused."""
+  limits = []
+  monkeypatch.setattr(table_parts, "run_part", lambda *a, **kw: limits.append(a[4]))
+  monkeypatch.setattr(table_parts, "report", lambda *a, **kw: [])
+  argv = ["--part", "sac-fusion.s0", "--no-compile-cache", "--out", str(tmp_path / "t")]
+  for extra in (["--time-limit", "600"], ["--time-limit", "600", "--score-reserve", "40"]):
+    assert table_main([*argv, "--runs", str(tmp_path / "r"), *extra]) == 0
+  assert limits == [pytest.approx(480, abs=1), pytest.approx(560, abs=1)]  # 600 - (90 + 30)
+  for bad, why in (
+    ([], "give --time-limit as well"),
+    (["--time-limit", "30"], "[0, --time-limit)"),
+  ):
+    with pytest.raises(SystemExit):
+      table_main([*argv, "--score-reserve", "30", *bad])
+    assert why in capsys.readouterr().err
+  assert len(limits) == 2  # refused before any part ran
+
+
 def test_returns_at_equal_env_steps():
   """Hand-computed: two one-seed parts of a row; milestone 300 averages the 2 epochs up to it."""
   curve = lambda rets: [  # noqa: E731

@@ -51,6 +51,12 @@ def _parser() -> argparse.ArgumentParser:
   parser.add_argument("--runs", default="runs/table1", help="folder of the training runs")
   parser.add_argument("--part", action="append", help="run only this part or row (repeatable)")
   parser.add_argument("--time-limit", type=float, help="seconds for this command, in total")
+  parser.add_argument(
+    "--score-reserve",
+    type=float,
+    help="seconds of --time-limit that a part's training leaves for its scoring (default: 15%% "
+    "of the time left plus 30 s; its scoring compiles beside the training, so a GPU needs less)",
+  )
   parser.add_argument("--redo-incomplete", action="store_true")
   parser.add_argument("--no-extra", action="store_true", help="only the six main rows")
   parser.add_argument(
@@ -116,6 +122,13 @@ def main(argv=None) -> int:
     parser.error("--small is the small protocol: give --small or --protocol, not both")
   if args.time_limit is not None and not args.time_limit > 0:
     parser.error(f"--time-limit must be positive seconds, got {args.time_limit}")
+  if args.score_reserve is not None:
+    if args.time_limit is None:
+      parser.error("--score-reserve is a share of --time-limit: give --time-limit as well")
+    if not 0 <= args.score_reserve < args.time_limit:
+      parser.error(
+        f"--score-reserve must be seconds in [0, --time-limit), got {args.score_reserve}"
+      )
   protocol = PROTOCOLS["small" if args.small else args.protocol or "paper"]
   if args.seeds_per_part is not None:
     try:
@@ -153,6 +166,7 @@ def main(argv=None) -> int:
       args.redo_incomplete,
       extra=not args.no_extra,
       compile_ahead=False if args.no_compile_ahead else None,
+      score_reserve=args.score_reserve,
     )
   except ValueError as e:
     print(f"error: {e}", file=sys.stderr)

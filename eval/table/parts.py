@@ -83,6 +83,14 @@ def curve_rows(metrics_path: Path, num_seeds: int) -> list[dict]:
   return out
 
 
+def training_limit(left: float, score_reserve: float | None = None) -> float:
+  """A part's training seconds out of the `left` seconds of the time limit: what remains after
+  the scoring's reserve (by default 15% of `left` plus 30 s, room for a scoring that compiles
+  and runs on a CPU)."""
+  reserve = 0.15 * left + 30 if score_reserve is None else score_reserve
+  return left - reserve
+
+
 def _train(
   config, part: Part, run_dir: Path, time_limit: float | None, log, compile_ahead: bool, jobs
 ) -> tuple[dict, float]:
@@ -306,9 +314,11 @@ def run_table(
   extra: bool = True,
   log=print,
   compile_ahead: bool | None = None,
+  score_reserve: float | None = None,
 ) -> list[dict]:
   """Runs the pending parts (those named in `only`, or all) in order while time is left, then
-  writes the report. Returns the report's rows."""
+  writes the report. Returns the report's rows. `score_reserve`: the seconds of the time left
+  that a part's training leaves for its scoring (default: 15% of them plus 30)."""
   start = time.perf_counter()
   done = load_parts(out)
   check_not_stale(protocol, out, done)
@@ -327,7 +337,6 @@ def run_table(
     if left is not None and left < protocol.get("min_part_s", 60):
       log(f"{left:.0f} s left: stopping before part {part.name}")
       break
-    # Keep room for scoring after training.
-    limit = None if left is None else 0.85 * left - 30
+    limit = None if left is None else training_limit(left, score_reserve)
     run_part(protocol, part, out, runs_dir, limit, log=log, compile_ahead=compile_ahead)
   return report(protocol, out, log=log)
