@@ -52,11 +52,9 @@ class jit_once:
 # (`GetLapackBatchChunkSize` / `ParallelBatchMap` in jaxlib's lapack_kernels.cc). An MJX step
 # has two such factorizations that do not depend on each other; when both run at once on a
 # two-thread pool (a 2-core machine), each thread waits for tasks that no free thread is left to
-# run, and the process hangs for ever, idle (gdb: both `tf_XLAEigen` threads in
-# `CholeskyFactorization`, the main thread in `BlockUntilReady`). Measured on the 2-core CPU:
-# 512 envs x 1 seed and 128 x 3 hang in the first chunk, 64 x 3 ran for hours; the XLA flag
-# `--xla_cpu_multi_thread_eigen=false` does not help. Under the threshold the kernel runs
-# inline, so on a CPU the env step runs in chunks small enough for that.
+# run, and the process hangs for ever, idle (docs/architecture.md, "CPU env steps in chunks").
+# Under the threshold the kernel runs inline, so on a CPU the env step runs in chunks small
+# enough for that.
 _LAPACK_PARALLEL_FLOP = 200_000
 
 

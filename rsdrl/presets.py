@@ -55,8 +55,8 @@ PROTOCOLS: dict[str, dict] = {
       "learn_alpha": False,
       "init_alpha": 1.0,
       # One gradient step per 32 transitions for every row, as 256 envs x 8 updates per
-      # vectorised step: about 66k updates per seed, and a one-seed image part takes about
-      # 6 minutes on one H100 (docs/perf_notes.md, "The Table I protocol's settings").
+      # vectorised step: about 66k updates per seed (docs/perf_notes.md, "The Table I
+      # protocol's settings", for what a part costs on a GPU).
       "num_envs": 256,
       "updates_per_step": 8,
       "batch_size": 256,
