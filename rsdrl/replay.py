@@ -145,21 +145,47 @@ def init(obs_example, action_size: int, capacity: int, num_envs: int) -> ReplayS
   return ReplayState(data=data, insert_pos=jnp.zeros((), jnp.int32), count=jnp.zeros((), jnp.int32))
 
 
+def _row(data: Row, obs, action, reward, terminated, truncated, lead: tuple) -> Row:
+  """One row of every env (behind the ``lead`` stacked axes), checked against the buffer."""
+  num_envs = data.reward.shape[len(lead) + 1]
+  chex.assert_shape(action, (*lead, num_envs, data.action.shape[-1]))
+  chex.assert_shape([reward, terminated, truncated], (*lead, num_envs))
+  row_of = lambda x: x[(slice(None),) * len(lead) + (0,)]  # noqa: E731
+  chex.assert_trees_all_equal_shapes(obs, jax.tree.map(row_of, data.obs))
+  return Row(obs, action, reward, terminated.astype(jnp.float32), truncated.astype(jnp.float32))
+
+
+def _write(data: Row, row: Row, pos, lead: int) -> Row:
+  def put(buf, x):
+    x = jnp.expand_dims(jnp.asarray(x, buf.dtype), lead)
+    return jax.lax.dynamic_update_slice(buf, x, (0,) * lead + (pos,) + (0,) * (x.ndim - lead - 1))
+
+  return jax.tree.map(put, data, row)
+
+
 def insert(state: ReplayState, obs, action, reward, terminated, truncated) -> ReplayState:
   """Writes one row (all envs) at ``insert_pos``; each argument has a leading num_envs axis."""
-  cap, num_envs = state.data.reward.shape
-  chex.assert_shape(action, (num_envs, state.data.action.shape[-1]))
-  chex.assert_shape([reward, terminated, truncated], (num_envs,))
-  chex.assert_trees_all_equal_shapes(obs, jax.tree.map(lambda x: x[0], state.data.obs))
-  row = Row(obs, action, reward, terminated.astype(jnp.float32), truncated.astype(jnp.float32))
-
-  def put(buf, x):
-    x = jnp.asarray(x, buf.dtype)[None]
-    return jax.lax.dynamic_update_slice(buf, x, (state.insert_pos,) + (0,) * (buf.ndim - 1))
-
-  data = jax.tree.map(put, state.data, row)
+  cap = state.data.reward.shape[0]
+  row = _row(state.data, obs, action, reward, terminated, truncated, ())
   return ReplayState(
-    data=data, insert_pos=(state.insert_pos + 1) % cap, count=jnp.minimum(state.count + 1, cap)
+    data=_write(state.data, row, state.insert_pos, 0),
+    insert_pos=(state.insert_pos + 1) % cap,
+    count=jnp.minimum(state.count + 1, cap),
+  )
+
+
+def insert_stacked(state: ReplayState, obs, action, reward, terminated, truncated) -> ReplayState:
+  """``insert`` into the buffers of several seeds stacked on a leading axis (every leaf of
+  ``state`` and every argument has it) that fill in lockstep, so share one insert row: each
+  leaf is one ``dynamic_update_slice`` of the stack. (``vmap(insert)``, with a row per seed,
+  lowers to a scatter.)"""
+  seeds, cap = state.data.reward.shape[:2]
+  row = _row(state.data, obs, action, reward, terminated, truncated, (seeds,))
+  pos = state.insert_pos[0]
+  return ReplayState(
+    data=_write(state.data, row, pos, 1),
+    insert_pos=jnp.broadcast_to((pos + 1) % cap, state.insert_pos.shape),
+    count=jnp.minimum(state.count + 1, cap),
   )
 
 

@@ -153,8 +153,9 @@ def _first(tree):
 
 
 def _make_env_step(agent, step_envs, sizes: Sizes):
-  """One seed's vectorised env step (random actions before ``random_iters``), its replay insert
-  and the per-env episode tallies: ``(seed_state, iteration) -> (seed_state, (sums, count))``."""
+  """One seed's vectorised env step (random actions before ``random_iters``) and the per-env
+  episode tallies: ``(seed_state, iteration) -> (seed_state, transition, (sums, count))``, the
+  transition (``replay.insert``'s arguments) for the chunk to write into the buffers."""
   n, a_size = sizes.num_envs, sizes.action_size
 
   def env_step(s: SeedState, iteration):
@@ -167,19 +168,14 @@ def _make_env_step(agent, step_envs, sizes: Sizes):
     done = next_state.done
     truncated = next_state.info["truncation"] * done
     terminated = done * (1.0 - truncated)
-    buffer = replay.insert(s.buffer, obs, action, next_state.reward, terminated, truncated)
     episode = {k: s.tally[k] + next_state.metrics[k] for k in s.tally}
     sums = {k: (v * done).sum() for k, v in episode.items()}
     tally = {k: v * (1.0 - done) for k, v in episode.items()}
     count = done.sum()
     s = s.replace(
-      env_state=next_state,
-      buffer=buffer,
-      key=key,
-      episodes=s.episodes + count.astype(jnp.int32),
-      tally=tally,
+      env_state=next_state, key=key, episodes=s.episodes + count.astype(jnp.int32), tally=tally
     )
-    return s, (sums, count)
+    return s, (obs, action, next_state.reward, terminated, truncated), (sums, count)
 
   return env_step
 
@@ -220,7 +216,9 @@ def _make_chunk(config: Config, sizes: Sizes, env_step, updates, traces: dict):
 
     def body(carry, _):
       seeds, it = carry
-      seeds, stats = jax.vmap(env_step, in_axes=(0, None))(seeds, it)
+      seeds, transition, stats = jax.vmap(env_step, in_axes=(0, None))(seeds, it)
+      # The seeds' buffers fill in lockstep: one in-place write of the stack, not a scatter.
+      seeds = seeds.replace(buffer=replay.insert_stacked(seeds.buffer, *transition))
       learn = it >= state.learn_from
       updated, losses = jax.lax.cond(learn, vupdates, skip, seeds)
       applied = jnp.broadcast_to(learn, seeds.episodes.shape).astype(jnp.float32)

@@ -39,6 +39,29 @@ def test_wrap_around_by_index():
   assert state.data.obs["image"].shape == (4, N, 2, 2, 4)
 
 
+def test_stacked_insert_is_vmapped_insert_as_one_in_place_write():
+  """Three seeds' buffers filled in lockstep: insert_stacked writes what vmap(insert) does,
+  through the wrap-around, as one dynamic_update_slice per leaf (vmap(insert) is a scatter)."""
+  seeds = 3
+  stack = lambda trees: jax.tree.map(lambda *xs: jnp.stack(xs), *trees)  # noqa: E731
+  init = stack([replay.init(obs_at(0), 2, 4 * N, N)] * seeds)
+  vins, sins = jax.vmap(replay.insert), replay.insert_stacked
+  want, got = init, init
+  for t in range(6):
+    obs = stack([obs_at(t + 10 * s) for s in range(seeds)])  # seed s sees step t + 10 s
+    flags = jnp.zeros((seeds, N))
+    args = (obs, jnp.full((seeds, N, 2), t / 100.0), jnp.full((seeds, N), float(t)), flags, flags)
+    want, got = jax.jit(vins)(want, *args), jax.jit(sins)(got, *args)
+  for a, b in zip(jax.tree.leaves(want), jax.tree.leaves(got)):
+    np.testing.assert_array_equal(a, b)
+  np.testing.assert_array_equal(got.insert_pos, [2] * seeds)
+  # Seed 2, env 1: rows 0, 1 hold steps 4, 5 and rows 2, 3 steps 2, 3 (each + 20).
+  np.testing.assert_array_equal(got.data.obs["sensor"][2, :, 1, 0], [2401, 2501, 2201, 2301])
+  text = lambda fn: jax.jit(fn).lower(init, *args).as_text()  # noqa: E731
+  assert "stablehlo.scatter" in text(vins) and "stablehlo.scatter" not in text(sins)
+  assert text(sins).count("stablehlo.dynamic_update_slice") == len(jax.tree.leaves(init.data))
+
+
 @pytest.mark.parametrize("steps", [3, 4, 9])
 def test_samples_only_rows_with_a_successor(steps):
   state = fill(steps, 4)
