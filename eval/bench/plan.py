@@ -171,6 +171,14 @@ PARTS = {
     + ["--cases", "default", "beside_init", "autotune_0", "no_triton_gemm"],
     480,
   ),
+  # The same for the 3-seed part of Table I's random-layouts row: its steady chunks' ms per
+  # 3-seed update with the env step, the acting pass and the replay insert beside it.
+  "loop_3seeds": (
+    "bench_gpu_loop_3seeds.json",
+    "eval.bench.compile",
+    ["--part", "sac-fusion-layoutsrandom.s0-2", "--chunks", "30", "--cases", "default"],
+    150,
+  ),
   # Scoring a part (eval/bench/scoring.py): a SAC image part's kept agents on both readings,
   # one agent set at a time or side by side, to the routes' end or for every step.
   "scoring": (
