@@ -176,9 +176,9 @@ def insert(state: ReplayState, obs, action, reward, terminated, truncated) -> Re
 
 def insert_stacked(state: ReplayState, obs, action, reward, terminated, truncated) -> ReplayState:
   """``insert`` into the buffers of several seeds stacked on a leading axis (every leaf of
-  ``state`` and every argument has it) that fill in lockstep, so share one insert row: each
-  leaf is one ``dynamic_update_slice`` of the stack. (``vmap(insert)``, with a row per seed,
-  lowers to a scatter.)"""
+  ``state`` and every argument has it) that fill in lockstep, so share one insert row: seed
+  0's ``insert_pos``, which the others' must equal. Each leaf is one ``dynamic_update_slice``
+  of the stack (``vmap(insert)``, with a row per seed, lowers to a scatter)."""
   seeds, cap = state.data.reward.shape[:2]
   row = _row(state.data, obs, action, reward, terminated, truncated, (seeds,))
   pos = state.insert_pos[0]

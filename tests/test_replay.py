@@ -49,14 +49,18 @@ def test_stacked_insert_is_vmapped_insert_as_one_in_place_write():
   want, got = init, init
   for t in range(6):
     obs = stack([obs_at(t + 10 * s) for s in range(seeds)])  # seed s sees step t + 10 s
-    flags = jnp.zeros((seeds, N))
-    args = (obs, jnp.full((seeds, N, 2), t / 100.0), jnp.full((seeds, N), float(t)), flags, flags)
+    by_seed = jnp.arange(seeds, dtype=jnp.float32)[:, None] + jnp.zeros((seeds, N))
+    action = jnp.stack([by_seed, -by_seed], -1) + t / 100.0
+    terminated, truncated = (by_seed + t) % 2 == 0, (by_seed + t) % 3 == 0
+    args = (obs, action, by_seed * 10 + t, terminated, truncated)
     want, got = jax.jit(vins)(want, *args), jax.jit(sins)(got, *args)
   for a, b in zip(jax.tree.leaves(want), jax.tree.leaves(got)):
     np.testing.assert_array_equal(a, b)
   np.testing.assert_array_equal(got.insert_pos, [2] * seeds)
   # Seed 2, env 1: rows 0, 1 hold steps 4, 5 and rows 2, 3 steps 2, 3 (each + 20).
   np.testing.assert_array_equal(got.data.obs["sensor"][2, :, 1, 0], [2401, 2501, 2201, 2301])
+  np.testing.assert_array_equal(got.data.reward[2, :, 1], [24, 25, 22, 23])
+  np.testing.assert_array_equal(got.data.terminated[1, :, 0], [0, 1, 0, 1])  # 1 + t even
   text = lambda fn: jax.jit(fn).lower(init, *args).as_text()  # noqa: E731
   assert "stablehlo.scatter" in text(vins) and "stablehlo.scatter" not in text(sins)
   assert text(sins).count("stablehlo.dynamic_update_slice") == len(jax.tree.leaves(init.data))

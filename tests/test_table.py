@@ -2,6 +2,7 @@
 
 import json
 import signal
+import time
 
 import jax
 import jax.numpy as jnp
@@ -487,14 +488,16 @@ def test_score_reserve_sets_the_parts_training_seconds(tmp_path, monkeypatch, ca
   for extra in (["--time-limit", "600"], ["--time-limit", "600", "--score-reserve", "40"]):
     assert table_main([*argv, "--runs", str(tmp_path / "r"), *extra]) == 0
   assert limits == [pytest.approx(480, abs=1), pytest.approx(560, abs=1)]  # 600 - (90 + 30)
-  for bad, why in (
-    ([], "give --time-limit as well"),
-    (["--time-limit", "30"], "[0, --time-limit)"),
-  ):
+  for bad, why in (([], "give --time-limit as well"), (["--time-limit", "30"], "[0, 30)")):
     with pytest.raises(SystemExit):
       table_main([*argv, "--score-reserve", "30", *bad])
     assert why in capsys.readouterr().err
   assert len(limits) == 2  # refused before any part ran
+  # A reserve that leaves the next part no training time stops the table before that part.
+  monkeypatch.setattr(table_parts, "run_part", lambda *a, **kw: limits.append(time.sleep(0.2)))
+  argv = [*argv, "--part", "sac-fusion.s1", "--runs", str(tmp_path / "r")]
+  assert table_main([*argv, "--time-limit", "1000", "--score-reserve", "999.9"]) == 0
+  assert len(limits) == 3 and "stopping before part sac-fusion.s1" in capsys.readouterr().out
 
 
 def test_returns_at_equal_env_steps():

@@ -54,8 +54,8 @@ def _parser() -> argparse.ArgumentParser:
   parser.add_argument(
     "--score-reserve",
     type=float,
-    help="seconds of --time-limit that a part's training leaves for its scoring (default: 15%% "
-    "of the time left plus 30 s; its scoring compiles beside the training, so a GPU needs less)",
+    help="seconds of the time left that each part's training leaves for its scoring (default: "
+    "15%% of it plus 30 s; a part's scoring compiles beside its training, so a GPU needs less)",
   )
   parser.add_argument("--redo-incomplete", action="store_true")
   parser.add_argument("--no-extra", action="store_true", help="only the six main rows")
@@ -127,7 +127,8 @@ def main(argv=None) -> int:
       parser.error("--score-reserve is a share of --time-limit: give --time-limit as well")
     if not 0 <= args.score_reserve < args.time_limit:
       parser.error(
-        f"--score-reserve must be seconds in [0, --time-limit), got {args.score_reserve}"
+        f"--score-reserve must be seconds in [0, {args.time_limit:g}) (below --time-limit), "
+        f"got {args.score_reserve:g}"
       )
   protocol = PROTOCOLS["small" if args.small else args.protocol or "paper"]
   if args.seeds_per_part is not None:

@@ -338,5 +338,8 @@ def run_table(
       log(f"{left:.0f} s left: stopping before part {part.name}")
       break
     limit = None if left is None else training_limit(left, score_reserve)
+    if limit is not None and limit <= 0:
+      log(f"{left:.0f} s left, all of it the scoring's reserve: stopping before part {part.name}")
+      break
     run_part(protocol, part, out, runs_dir, limit, log=log, compile_ahead=compile_ahead)
   return report(protocol, out, log=log)
