@@ -179,6 +179,14 @@ PARTS = {
     ["--part", "sac-fusion-layoutsrandom.s0-2", "--chunks", "30", "--cases", "default"],
     150,
   ),
+  # The seeds' replay insert as one write of the stacked buffers against vmap(insert)'s scatter,
+  # two trainers of the 3-seed part in one process (eval/bench/replay_insert.py).
+  "replay_insert": (
+    "bench_gpu_replay_insert.json",
+    "eval.bench.replay_insert",
+    ["--part", "sac-fusion-layoutsrandom.s0-2", "--rounds", "20"],
+    200,
+  ),
   # Scoring a part (eval/bench/scoring.py): a SAC image part's kept agents on both readings,
   # one agent set at a time or side by side, to the routes' end or for every step.
   "scoring": (
