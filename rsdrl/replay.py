@@ -156,6 +156,8 @@ def _row(data: Row, obs, action, reward, terminated, truncated, lead: tuple) -> 
 
 
 def _write(data: Row, row: Row, pos, lead: int) -> Row:
+  """``row`` written at row ``pos`` (the axis after the ``lead`` stacked ones) of every leaf."""
+
   def put(buf, x):
     x = jnp.expand_dims(jnp.asarray(x, buf.dtype), lead)
     return jax.lax.dynamic_update_slice(buf, x, (0,) * lead + (pos,) + (0,) * (x.ndim - lead - 1))
