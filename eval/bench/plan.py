@@ -171,16 +171,9 @@ PARTS = {
     + ["--cases", "default", "beside_init", "autotune_0", "no_triton_gemm"],
     480,
   ),
-  # The same for the 3-seed part of Table I's random-layouts row: its steady chunks' ms per
-  # 3-seed update with the env step, the acting pass and the replay insert beside it.
-  "loop_3seeds": (
-    "bench_gpu_loop_3seeds.json",
-    "eval.bench.compile",
-    ["--part", "sac-fusion-layoutsrandom.s0-2", "--chunks", "30", "--cases", "default"],
-    150,
-  ),
   # The seeds' replay insert as one write of the stacked buffers against vmap(insert)'s scatter,
-  # two trainers of the 3-seed part in one process (eval/bench/replay_insert.py).
+  # two trainers of the 3-seed part in one process (eval/bench/replay_insert.py): each way's
+  # steady chunks, in ms per 3-seed update with the env step beside it.
   "replay_insert": (
     "bench_gpu_replay_insert.json",
     "eval.bench.replay_insert",
