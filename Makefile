@@ -88,7 +88,8 @@ video: $(STAMP)  ## a GIF and an MP4 of a run driving a held-out route -> docs/v
 # report. PART=name (repeatable via spaces) picks parts or rows; TIME_LIMIT=seconds bounds the
 # command, SCORE_RESERVE=seconds of it left to each part's scoring; SMALL=1 is the tiny CPU
 # protocol, written to a temp dir (or TABLE_OUT);
-# SEEDS_PER_PART=3 trains the three seeds of an image or fusion row side by side in one part.
+# SEEDS_PER_PART=1 trains an image or fusion row one seed per part (default: its three seeds
+# side by side in one part).
 PART ?=
 TIME_LIMIT ?=
 SCORE_RESERVE ?=

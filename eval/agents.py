@@ -12,15 +12,16 @@ import numpy as np
 from envs import track as track_lib
 from eval import evaluate
 from rsdrl import agent_file
-from rsdrl.agent_load import load_agent
+from rsdrl.agent_load import load_agents
 from rsdrl.cpu import cpu_step_chunk
 
 
-def load_seed(source: Path, env, seed: int, which: str):
-  """One seed's agent from a run folder or a kept-agents file (``rsdrl.agent_file``)."""
+def load_seeds(source: Path, env, which: str):
+  """(agent module, every seed's agent state stacked on a leading seed axis) from a run folder
+  or a kept-agents file, read once."""
   if Path(source).is_file():
-    return agent_file.load(source, env, seed, which)
-  return load_agent(source, env, seed, which)
+    return agent_file.load_all(source, env, which)[:2]
+  return load_agents(source, env, which)[:2]
 
 
 def rollout_route_sets(
@@ -55,7 +56,7 @@ def rollout_route_sets(
     out = rollout_route_sets(source, config, shared, *args, program_env) if shared else {}
     out.update({n: rollout_route_sets(source, config, {n: e}, *args)[n] for n, e in own.items()})
     return {n: out[n] for n in route_envs}
-  loaded = {w: [load_seed(source, first, i, w) for i in range(config.num_seeds)] for w in which}
+  loaded = {w: load_seeds(source, first, w) for w in which}
   program, one_batch = _setup(first, loaded, config, routes, max_steps, until_done, one_batch)
   states, data = _arguments(program, first, loaded, route_envs, routes)
   run = program["run"]
@@ -83,7 +84,8 @@ def compile_route_sets(
     for group in ([shared] if shared else []) + [{n: e} for n, e in own.items()]:
       compile_route_sets(config, group, routes, max_steps, which, until_done)
     return
-  loaded = {w: [(*agent_file.zero_state(config, first), config)] * config.num_seeds for w in which}
+  zeros = agent_file.zero_state(config, first, num_seeds=config.num_seeds)
+  loaded = {w: zeros for w in which}
   program, one_batch = _setup(first, loaded, config, routes, max_steps, until_done, None)
   states, data = _arguments(program, first, loaded, route_envs, routes)
   # Every route set and agent set has the same shapes (road maps grown to one size).
@@ -111,7 +113,7 @@ def _as_sets(which) -> tuple[str, ...]:
 def _setup(first, loaded: dict, config, routes: int, max_steps, until_done, one_batch):
   """(the process's program for these agents on ``first``'s routes, whether it runs the agent
   sets side by side)."""
-  agent = next(iter(loaded.values()))[0][0]
+  agent = next(iter(loaded.values()))[0]
   if one_batch is None:  # a GPU steps a larger batch in about the time; a CPU does not
     one_batch = jax.default_backend() != "cpu"  # (docs/perf_notes.md, "Scoring a part")
   batch = routes * config.num_seeds * len(loaded)
@@ -123,17 +125,15 @@ def _setup(first, loaded: dict, config, routes: int, max_steps, until_done, one_
 def _arguments(program: dict, first, loaded: dict, route_envs: dict, routes: int):
   """({agent set: the seeds' states stacked}, {route set: its route data}): the program's
   arguments, in the shapes and types its compile saw."""
-  # Each load builds its own template, whose static fields need not compare equal: stack the
+  # Each load builds its own template, whose static fields need not compare equal: put the
   # leaves into one structure, the program's first (so one trace serves every set and every
   # later call), as host arrays: a checkpoint restores committed device arrays, a kept-agents
   # file host ones, and jit compiles a program per argument sharding.
-  template = next(iter(loaded.values()))[0][1]
+  template = next(iter(loaded.values()))[1]
   treedef = program.setdefault("treedef", jax.tree.structure(template))
   states = {
-    w: jax.tree.unflatten(
-      treedef, [np.stack(x) for x in zip(*(jax.tree.leaves(s) for _, s, _ in seeds))]
-    )
-    for w, seeds in loaded.items()
+    w: jax.tree.unflatten(treedef, [np.asarray(x) for x in jax.tree.leaves(stacked)])
+    for w, (_, stacked) in loaded.items()
   }
   program_data = program["data"]
   data = {

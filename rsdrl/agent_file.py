@@ -39,9 +39,8 @@ def export(
   for w in which:
     if w == "val_best" and not checkpoint.steps(run_dir, w):
       continue
-    seeds = [agent_load.load_agent(run_dir, env, i, w)[1] for i in range(config.num_seeds)]
-    dicts = [_kept(serialization.to_state_dict(s)) for s in seeds]
-    sets[w] = jax.tree.map(lambda *x: np.stack(x), *dicts)
+    # Every seed in one restore of the checkpoint, on their stacked seed axis.
+    sets[w] = _kept(serialization.to_state_dict(agent_load.load_agents(run_dir, env, w)[1]))
     steps[w] = checkpoint.steps(run_dir, w)[0]
   if not sets:
     raise checkpoint.RunError(f"{run_dir} has no agents to keep (no checkpoint)")
@@ -84,25 +83,46 @@ def config_of(path: Path) -> Config:
 def load(path: Path, env, seed_index: int = 0, which: str = "final"):
   """(agent module, agent state of seed ``seed_index``, config) from a kept-agents file; the
   state's target networks and optimiser states are zeros."""
+  agent, stacked, config = load_all(path, env, which)
+  if not 0 <= seed_index < config.num_seeds:
+    raise ValueError(f"seed_index {seed_index} out of range: {path} has {config.num_seeds} seed(s)")
+  return agent, jax.tree.map(lambda x: x[seed_index], stacked), config
+
+
+def load_all(path: Path, env, which: str = "final"):
+  """(agent module, every seed's agent state stacked on a leading seed axis, config) from a
+  kept-agents file read once; as ``load``, the target networks and optimiser states are zeros."""
   payload = read(path)
   config = Config.from_dict(json.loads(payload["config"]))
   if which not in payload["sets"]:
     raise ValueError(f"{path} has no {which!r} agents; it has {', '.join(payload['sets'])}")
-  if not 0 <= seed_index < config.num_seeds:
-    raise ValueError(f"seed_index {seed_index} out of range: {path} has {config.num_seeds} seed(s)")
-  kept = jax.tree.map(lambda x: jnp.asarray(x[seed_index]), payload["sets"][which])
-  agent, state = zero_state(config, env, kept)
+  kept = jax.tree.map(jnp.asarray, payload["sets"][which])
+  agent, state = zero_state(config, env, kept, num_seeds=config.num_seeds)
   return agent, state, config
 
 
-def zero_state(config: Config, env, kept: dict | None = None):
+def zero_state(config: Config, env, kept: dict | None = None, num_seeds: int | None = None):
   """(agent module, an agent state of ``config`` on ``env``): zeros, but the entries of
   ``kept`` (a state dict of ``KEPT`` keys). The structure, shapes and dtypes of what ``load``
-  returns, so a program compiled for one serves the other."""
+  returns (with ``num_seeds``: of what ``load_all`` returns, a leading seed axis), so a program
+  compiled for one serves the other."""
   agent, shapes = agent_load.template(config, env)
-  state = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), serialization.to_state_dict(shapes))
+  lead = () if num_seeds is None else (num_seeds,)
+  state = jax.tree.map(
+    lambda s: jnp.zeros(lead + s.shape, s.dtype), serialization.to_state_dict(shapes)
+  )
   state.update(kept or {})
   return agent, serialization.from_state_dict(shapes, state)
 
 
-__all__ = ["FORMAT", "KEPT", "config_of", "export", "load", "read", "read_extra", "zero_state"]
+__all__ = [
+  "FORMAT",
+  "KEPT",
+  "config_of",
+  "export",
+  "load",
+  "load_all",
+  "read",
+  "read_extra",
+  "zero_state",
+]

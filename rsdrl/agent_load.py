@@ -1,6 +1,7 @@
-"""Loading a run's agent to act and score: its final agents (the newest checkpoint) or its
-validation-best ones, one step read once (``agent_step``, ``load_agent``); ``template``: the
-agent state's structure for a config and env, nothing computed."""
+"""Loading a run's agents to act and score: its final agents (the newest checkpoint) or its
+validation-best ones, one step read once (``agent_step``; one seed: ``load_agent``, every seed
+in one restore: ``load_agents``); ``template``: the agent state's structure for a config and
+env, nothing computed."""
 
 from __future__ import annotations
 
@@ -58,6 +59,21 @@ def load_agent(
   readable checkpoint (``which="final"``) or its validation-best agents (``"val_best"``), or
   those of env step ``step``: the config and the agent come from that one step, read once.
   ``env``: an env with the run's observation (e.g. its held-out variant)."""
+  if which not in checkpoint.WHICH:
+    raise ValueError(f"which={which!r} is not valid; expected one of {checkpoint.WHICH}")
+  step = agent_step(run_dir, which) if step is None else step
+  config = checkpoint.read_config(run_dir, step)
+  if not 0 <= seed_index < config.num_seeds:
+    raise ValueError(
+      f"seed_index {seed_index} out of range: the run trained {config.num_seeds} seed(s)"
+    )
+  agent, stacked, config = load_agents(run_dir, env, which, step)
+  return agent, jax.tree.map(lambda x: x[seed_index], stacked), config
+
+
+def load_agents(run_dir: Path, env, which: str = "final", step: int | None = None):
+  """(agent module, every seed's agent state stacked on a leading seed axis, run config), as
+  ``load_agent`` reads them, in one restore of the checkpoint."""
   import orbax.checkpoint as ocp
 
   if which not in checkpoint.WHICH:
@@ -65,10 +81,6 @@ def load_agent(
   if step is None:
     step = agent_step(run_dir, which)
   config = checkpoint.read_config(run_dir, step)
-  if not 0 <= seed_index < config.num_seeds:
-    raise ValueError(
-      f"seed_index {seed_index} out of range: the run trained {config.num_seeds} seed(s)"
-    )
   # The state's structure and shapes only (its values come from the checkpoint): no init to run.
   agent, shapes = template(config, env)
   # Onto this process's first device, whatever mesh the run was saved from.
@@ -86,8 +98,7 @@ def load_agent(
     mngr.close()
   if restored is None:  # raised outside the except: orbax's error is not kept alive
     raise checkpoint.CorruptCheckpoint(message)
-  one_seed = jax.tree.map(lambda x: jnp.asarray(x[seed_index]), restored["agent"])
-  return agent, serialization.from_state_dict(shapes, one_seed), config
+  return agent, serialization.from_state_dict(shapes, restored["agent"]), config
 
 
-__all__ = ["agent_step", "load_agent", "template"]
+__all__ = ["agent_step", "load_agent", "load_agents", "template"]

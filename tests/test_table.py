@@ -158,39 +158,43 @@ def test_rgb_only_camera_and_variant_errors():
 def test_parts_and_names():
   names = [p.name for p in protocol.parts(protocol.PAPER_PROTOCOL)]
   assert len(names) == len(set(names))
-  assert "sac-sensor.s0-2" in names and "sac-fusion.s0" in names and "ddpg-image.s2" in names
-  assert "sac-sensor-world.s0-2" in names and "sac-fusion-rgbd.s0" in names
-  assert "sac-fusion-discount0.999.s2" in names and "sac-sensor-num_obstacles3.s0-2" in names
+  # Every row trains its three seeds side by side in one part.
+  assert "sac-sensor.s0-2" in names and "sac-fusion.s0-2" in names and "ddpg-image.s0-2" in names
+  assert "sac-sensor-world.s0-2" in names and "sac-fusion-rgbd.s0-2" in names
+  assert "sac-fusion-discount0.999.s0-2" in names and "sac-sensor-num_obstacles3.s0-2" in names
+  assert not [n for n in names if not n.endswith(".s0-2")]
   rows = {p.row.name for p in protocol.parts(protocol.PAPER_PROTOCOL, extra=False)}
   assert rows == set(protocol.PAPER_TABLE)
   # Rows differ in algo and obs; rows with an image also compute their convs in bf16.
   by_name = {p.name: p for p in protocol.parts(protocol.PAPER_PROTOCOL)}
-  fusion = protocol.make_config(protocol.PAPER_PROTOCOL, by_name["ddpg-fusion.s1"])
+  fusion = protocol.make_config(protocol.PAPER_PROTOCOL, by_name["ddpg-fusion.s0-2"])
   sensor = protocol.make_config(protocol.PAPER_PROTOCOL, by_name["sac-sensor.s0-2"])
   assert sensor.total_episodes == fusion.total_episodes == 5000
-  assert (fusion.algo, fusion.obs, fusion.seed, fusion.num_seeds) == ("ddpg", "fusion", 1, 1)
+  assert (fusion.algo, fusion.obs, fusion.seed, fusion.num_seeds) == ("ddpg", "fusion", 0, 3)
   assert fusion.compute_dtype == "bfloat16" and sensor.compute_dtype == "float32"
   env = dict(fusion.env_overrides)
   assert (env["image_height"], env["image_width"], env["camera_depth"]) == (32, 32, False)
   same = ("learning_rate", "replay_capacity", "num_envs", "updates_per_step", "batch_size")
   assert [getattr(fusion, k) for k in same] == [getattr(sensor, k) for k in same]
   # The extra rows change their one key on top of the protocol's.
-  obstacles = protocol.make_config(protocol.PAPER_PROTOCOL, by_name["sac-fusion-num_obstacles3.s1"])
+  obstacles = protocol.make_config(
+    protocol.PAPER_PROTOCOL, by_name["sac-fusion-num_obstacles3.s0-2"]
+  )
   assert dict(obstacles.env_overrides)["num_obstacles"] == 3 and obstacles.discount == 0.99
   assert dict(obstacles.env_overrides)["image_height"] == 32
-  longer = protocol.make_config(protocol.PAPER_PROTOCOL, by_name["sac-fusion-discount0.999.s0"])
+  longer = protocol.make_config(protocol.PAPER_PROTOCOL, by_name["sac-fusion-discount0.999.s0-2"])
   assert longer.discount == 0.999 and "num_obstacles" not in dict(longer.env_overrides)
 
 
 def test_parts_of_several_pixel_seeds_and_the_seeds_counted_once(tmp_path):
   paper = protocol.PAPER_PROTOCOL
-  batched = protocol.with_seeds_per_part(paper, 3)
-  names = {p.name for p in protocol.parts(batched)}
-  assert {"sac-fusion.s0-2", "ddpg-image.s0-2", "sac-sensor.s0-2"} <= names
-  assert "sac-fusion.s0" not in names
+  single = protocol.with_seeds_per_part(paper, 1)
+  names = {p.name for p in protocol.parts(single)}
+  assert {"sac-fusion.s0", "ddpg-image.s2", "sac-sensor.s0-2"} <= names  # sensor rows stay 3
+  assert "sac-fusion.s0-2" not in names
   # Three vmapped seeds train as three one-seed parts do: only the seeds differ.
-  three = protocol.make_config(batched, protocol.part_named(paper, "sac-fusion.s0-2")).to_dict()
-  one = protocol.make_config(paper, protocol.part_named(paper, "sac-fusion.s0")).to_dict()
+  three = protocol.make_config(paper, protocol.part_named(paper, "sac-fusion.s0-2")).to_dict()
+  one = protocol.make_config(single, protocol.part_named(paper, "sac-fusion.s0")).to_dict()
   assert {k for k in one if one[k] != three[k]} == {"num_seeds"}
   assert three["conv_impl"] == "rows"
   assert protocol.part_named(paper, "sac-fusion-discount0.999.s1-2").seeds == (1, 2)
@@ -244,7 +248,8 @@ def test_small_table_end_to_end(tmp_path):
   ahead = trained["perf"]["compiled_ahead"]
   assert set(ahead["seconds"]) == {"evaluations"} and ahead["seconds"]["evaluations"] > 0
   assert ahead["waited_s"] >= 0
-  assert sum(ahead["first_call_compile_s"].values()) < 1.0, ahead
+  # Its first call compiled at most small eager ops, not the program (a tenth of its seconds).
+  assert sum(ahead["first_call_compile_s"].values()) < 0.1 * ahead["seconds"]["evaluations"], ahead
   # The first chunk was compiled from the state's shapes beside the init: the chunk ran the
   # thread's program (one trace, one executable) and compiled nothing itself.
   perf = trained["perf"]
@@ -481,24 +486,52 @@ def test_no_compile_ahead_reaches_the_parts(tmp_path, monkeypatch):
 
 def test_score_reserve_sets_the_parts_training_seconds(tmp_path, monkeypatch, capsys):
   """A part trains for the time left less the scoring's reserve: by default 15% of it plus 30 s,
-  or --score-reserve's seconds; a reserve without a time limit, or not below it, is refused."""
+  5% plus 30 s where the scoring compiles beside the training, or --score-reserve's seconds; a
+  reserve without a time limit, or not below it, is refused."""
   limits = []
   monkeypatch.setattr(table_parts, "run_part", lambda *a, **kw: limits.append(a[4]))
   monkeypatch.setattr(table_parts, "report", lambda *a, **kw: [])
-  argv = ["--part", "sac-fusion.s0", "--no-compile-cache", "--out", str(tmp_path / "t")]
+  argv = ["--part", "sac-fusion.s0-2", "--no-compile-cache", "--out", str(tmp_path / "t")]
   for extra in (["--time-limit", "600"], ["--time-limit", "600", "--score-reserve", "40"]):
     assert table_main([*argv, "--runs", str(tmp_path / "r"), *extra]) == 0
   assert limits == [pytest.approx(480, abs=1), pytest.approx(560, abs=1)]  # 600 - (90 + 30)
+  table_parts.run_table(
+    protocol.PAPER_PROTOCOL,
+    tmp_path / "t",
+    tmp_path / "r",
+    ["sac-fusion.s0-2"],
+    600,
+    log=lambda m: None,
+    compile_ahead=True,
+  )
+  assert limits[2] == pytest.approx(540, abs=1)  # 600 - (30 + 30)
   for bad, why in (([], "give --time-limit as well"), (["--time-limit", "30"], "[0, 30)")):
     with pytest.raises(SystemExit):
       table_main([*argv, "--score-reserve", "30", *bad])
     assert why in capsys.readouterr().err
-  assert len(limits) == 2  # refused before any part ran
+  assert len(limits) == 3  # refused before any part ran
+  # A one-seed part's name needs --seeds-per-part 1, and the refusal says so.
+  assert table_main(["--part", "sac-fusion.s1", "--out", str(tmp_path / "t")]) == 2
+  assert "sac-fusion.s1: parts of another --seeds-per-part" in capsys.readouterr().err
   # A reserve that leaves the next part no training time stops the table before that part.
   monkeypatch.setattr(table_parts, "run_part", lambda *a, **kw: limits.append(time.sleep(0.2)))
-  argv = [*argv, "--part", "sac-fusion.s1", "--runs", str(tmp_path / "r")]
+  argv = [*argv, "--part", "sac-image.s0-2", "--runs", str(tmp_path / "r")]
   assert table_main([*argv, "--time-limit", "1000", "--score-reserve", "999.9"]) == 0
-  assert len(limits) == 3 and "stopping before part sac-fusion.s1" in capsys.readouterr().out
+  assert len(limits) == 4 and "stopping before part sac-image.s0-2" in capsys.readouterr().out
+
+
+def test_a_part_refused_for_memory_names_one_seed_per_part(tmp_path, monkeypatch, capsys):
+  def refuse(*a, **kw):
+    raise MemoryError("replay buffer of 1,000,000 transitions x 3 seed(s) needs 9 GiB")
+
+  monkeypatch.setattr(table_cli, "run_table", refuse)
+  argv = ["--part", "sac-fusion.s0-2", "--no-compile-cache", "--out", str(tmp_path / "t")]
+  assert table_main([*argv, "--runs", str(tmp_path / "r")]) == 1
+  assert "x 3 seed(s) needs 9 GiB; or train one seed per part: --seeds-per-part 1" in (
+    capsys.readouterr().err
+  )
+  assert table_main([*argv, "--runs", str(tmp_path / "r"), "--seeds-per-part", "1"]) == 1
+  assert "--seeds-per-part" not in capsys.readouterr().err  # one seed a part already
 
 
 def test_returns_at_equal_env_steps():
@@ -527,11 +560,11 @@ def test_no_part_starts_without_time_for_it(tmp_path):
     protocol.PAPER_PROTOCOL,
     tmp_path / "t",
     tmp_path / "runs",
-    only=["sac-fusion.s0"],
+    only=["sac-fusion.s0-2"],
     time_limit=300,
     log=logs.append,
   )
-  assert any("stopping before part sac-fusion.s0" in m for m in logs)
+  assert any("stopping before part sac-fusion.s0-2" in m for m in logs)
   assert not (tmp_path / "runs").exists() and not (tmp_path / "t" / "parts").exists()
 
 

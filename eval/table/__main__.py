@@ -3,8 +3,8 @@ the 25 held-out routes and kept as OUT/parts/<part>.json; a done part never runs
 
     python -m eval.table --list                      # the parts and which are done
     python -m eval.table --time-limit 540            # run pending parts that fit, then report
-    python -m eval.table --part sac-fusion.s0        # one part, then report
-    python -m eval.table --seeds-per-part 3 --part sac-fusion.s0-2  # three seeds in one part
+    python -m eval.table --part sac-fusion.s0-2      # one part (3 seeds, vmapped), then report
+    python -m eval.table --seeds-per-part 1 --part sac-fusion.s0    # a part of one seed
     python -m eval.table --report                    # only rewrite the report from done parts
     python -m eval.table --rescore                   # score the kept agents again, no training
     python -m eval.table --small --out /tmp/t1       # the tiny CPU variant (tests, SMALL=1)
@@ -55,7 +55,8 @@ def _parser() -> argparse.ArgumentParser:
     "--score-reserve",
     type=float,
     help="seconds of the time left that each part's training leaves for its scoring (default: "
-    "15%% of it plus 30 s; a part's scoring compiles beside its training, so a GPU needs less)",
+    "15%% of it plus 30 s; 5%% plus 30 s where the scoring compiles beside the training, as on "
+    "a GPU)",
   )
   parser.add_argument("--redo-incomplete", action="store_true")
   parser.add_argument("--no-extra", action="store_true", help="only the six main rows")
@@ -63,7 +64,8 @@ def _parser() -> argparse.ArgumentParser:
     "--seeds-per-part",
     type=int,
     help="seeds trained side by side (vmapped) in each image and fusion part, one program "
-    "(default: the protocol's, 1 for the paper); a part names its seeds, e.g. sac-fusion.s0-2",
+    "(default: the protocol's, 3 for the paper; 1 needs a third of the replay memory); a part "
+    "names its seeds, e.g. sac-fusion.s0-2 or sac-fusion.s0",
   )
   parser.add_argument("--list", action="store_true", help="list the parts and their status")
   parser.add_argument("--report", action="store_true", help="only rewrite the report")
@@ -113,6 +115,14 @@ def _compile_cache(args) -> None:
     return
   jax.config.update("jax_compilation_cache_dir", str(Path(args.runs) / "jax_cache"))
   jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+def _memory_hint(protocol: dict, error: Exception) -> str:
+  """For a part refused for memory while the image rows train several seeds per part: the
+  flag that trains one seed per part."""
+  if not isinstance(error, MemoryError) or protocol["seeds_per_part"]["image"] < 2:
+    return ""
+  return "; or train one seed per part: --seeds-per-part 1 (make table SEEDS_PER_PART=1)"
 
 
 def main(argv=None) -> int:
@@ -173,7 +183,7 @@ def main(argv=None) -> int:
     print(f"error: {e}", file=sys.stderr)
     return 2
   except (RunError, MemoryError) as e:  # a part's run refused (folder, memory)
-    print(f"error: {e}", file=sys.stderr)
+    print(f"error: {e}{_memory_hint(protocol, e)}", file=sys.stderr)
     return 1
   except Interrupted as e:
     print(f"stopped by {e}: the table's report was not rewritten", file=sys.stderr)

@@ -83,12 +83,16 @@ def curve_rows(metrics_path: Path, num_seeds: int) -> list[dict]:
   return out
 
 
-def training_limit(left: float, score_reserve: float | None = None) -> float:
+def training_limit(
+  left: float, score_reserve: float | None = None, compile_ahead: bool = False
+) -> float:
   """A part's training seconds out of the `left` seconds of the time limit: what remains after
-  the scoring's reserve (by default 15% of `left` plus 30 s, room for a scoring that compiles
-  and runs on a CPU)."""
-  reserve = 0.15 * left + 30 if score_reserve is None else score_reserve
-  return left - reserve
+  the scoring's reserve. By default 15% of `left` plus 30 s, room for a scoring that compiles
+  after the training (on a CPU); 5% plus 30 s where the scoring compiles beside the training
+  (``compile_ahead``, the default off a CPU)."""
+  if score_reserve is not None:
+    return left - score_reserve
+  return left - ((0.05 if compile_ahead else 0.15) * left + 30)
 
 
 def _train(
@@ -304,6 +308,8 @@ def _todo(protocol: dict, only: list[str] | None, extra: bool) -> list[Part]:
     unknown = sorted(set(only) - known)
     if unknown:
       also = "" if extra else " (extra rows are off: drop --no-extra)"
+      if split := [n for n in unknown if part_named(protocol, n)]:
+        also += f" ({', '.join(split)}: parts of another --seeds-per-part)"
       raise ValueError(f"unknown part(s) {unknown}{also}; valid: {', '.join(sorted(known))}")
   return [p for p in candidates if only is None or p.name in only or p.row.name in only]
 
@@ -322,7 +328,7 @@ def run_table(
 ) -> list[dict]:
   """Runs the pending parts (those named in `only`, or all) in order while time is left, then
   writes the report. Returns the report's rows. `score_reserve`: the seconds of the time left
-  that a part's training leaves for its scoring (default: 15% of them plus 30)."""
+  that a part's training leaves for its scoring (default: ``training_limit``'s)."""
   start = time.perf_counter()
   done = load_parts(out)
   check_not_stale(protocol, out, done)
@@ -341,7 +347,8 @@ def run_table(
     if left is not None and left < protocol.get("min_part_s", 60):
       log(f"{left:.0f} s left: stopping before part {part.name}")
       break
-    limit = None if left is None else training_limit(left, score_reserve)
+    ahead = by_default() if compile_ahead is None else compile_ahead
+    limit = None if left is None else training_limit(left, score_reserve, ahead)
     if limit is not None and limit <= 0:
       log(f"{left:.0f} s left, all of it the scoring's reserve: stopping before part {part.name}")
       break

@@ -25,9 +25,11 @@ PAPER_PROTOCOL = {
   # budget stops the run (learned agents drive 350-550 steps per episode).
   "steps_per_episode": 400,
   "seeds": (0, 1, 2),
-  # Seeds trained side by side (vmapped) in one part, per obs; `--seeds-per-part` sets the image
-  # and fusion rows' (docs/perf_notes.md weighs one seed per part against three).
-  "seeds_per_part": {"sensor": 3, "image": 1, "fusion": 1},
+  # Seeds trained side by side (vmapped) in one part, per obs: one program, one env loop and
+  # one scoring for the three (docs/perf_notes.md, "The main table's rows as 3-seed parts").
+  # `--seeds-per-part 1` trains the image and fusion rows one seed per part, with a third of
+  # the replay memory.
+  "seeds_per_part": {"sensor": 3, "image": 3, "fusion": 3},
   # A part starts only with at least this many seconds of `--time-limit` left: one started with
   # less only ends incomplete (a part cannot resume).
   "min_part_s": 420,
