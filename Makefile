@@ -89,18 +89,19 @@ video: $(STAMP)  ## a GIF and an MP4 of a run driving a held-out route -> docs/v
 # command, SCORE_RESERVE=seconds of it left to each part's scoring; SMALL=1 is the tiny CPU
 # protocol, written to a temp dir (or TABLE_OUT);
 # SEEDS_PER_PART=1 trains an image or fusion row one seed per part (default: its three seeds
-# side by side in one part).
+# side by side in one part); NO_EXTRA=1 runs the six main rows only.
 PART ?=
 TIME_LIMIT ?=
 SCORE_RESERVE ?=
 SEEDS_PER_PART ?=
 SMALL ?= 0
+NO_EXTRA ?= 0
 TABLE_OUT ?=
-table: $(STAMP)  ## Table I under the paper protocol, in parts -> docs/results/table1/: PART=... TIME_LIMIT=s SCORE_RESERVE=s SEEDS_PER_PART=n SMALL=1 TABLE_OUT=dir
+table: $(STAMP)  ## Table I under the paper protocol, in parts -> docs/results/table1/: PART=... TIME_LIMIT=s SCORE_RESERVE=s SEEDS_PER_PART=n NO_EXTRA=1 SMALL=1 TABLE_OUT=dir
 	$(PY) -m eval.table $(if $(filter 1,$(SMALL)),--small) $(if $(TABLE_OUT),--out $(TABLE_OUT)) \
 	  $(foreach p,$(PART),--part $(p)) $(if $(TIME_LIMIT),--time-limit $(TIME_LIMIT)) \
 	  $(if $(SCORE_RESERVE),--score-reserve $(SCORE_RESERVE)) \
-	  $(if $(SEEDS_PER_PART),--seeds-per-part $(SEEDS_PER_PART))
+	  $(if $(SEEDS_PER_PART),--seeds-per-part $(SEEDS_PER_PART)) $(if $(filter 1,$(NO_EXTRA)),--no-extra)
 
 bench-env: $(STAMP)  ## env steps/s (physics, sensor, fusion) at several batch sizes -> docs/results/bench_env_<backend>.json
 	$(PY) -m eval.bench.env
