@@ -356,7 +356,8 @@ class _Run:
     due = evaluations_lib.programs(self.trainer, due_eval, due_val)
     report = None if self.ahead is None else self.ahead.wait_timed(*due)
     first = report is not None and self.ahead_report is None and bool(due)
-    with compile_seconds() as compiled:
+    lowered: list = []
+    with compile_seconds(lowered) as compiled:
       t0 = time.perf_counter()
       key = self.eval_key  # a validation alone leaves the key stream where it is
       if due_eval:
@@ -376,6 +377,7 @@ class _Run:
       record["perf/evaluations_compile_s"] = float(sum(compiled.values()))
     if first:
       report["first_call_compile_s"] = {k: round(v, 3) for k, v in compiled.items()}
+      report["first_call_lowered"] = sorted(set(lowered))  # other threads' programs too
       self.ahead_report = report
 
   def _write(self, epoch_i: int, env_steps: int) -> None:

@@ -248,8 +248,9 @@ def test_small_table_end_to_end(tmp_path):
   ahead = trained["perf"]["compiled_ahead"]
   assert set(ahead["seconds"]) == {"evaluations"} and ahead["seconds"]["evaluations"] > 0
   assert ahead["waited_s"] >= 0
-  # Its first call compiled at most small eager ops, not the program (a tenth of its seconds).
-  assert sum(ahead["first_call_compile_s"].values()) < 0.1 * ahead["seconds"]["evaluations"], ahead
+  # The events are the process's: the scoring's compile in its own thread may overlap the call,
+  # so what counts is that the call lowered no program of the evaluations itself.
+  assert "jit(evaluations)" not in ahead["first_call_lowered"], ahead
   # The first chunk was compiled from the state's shapes beside the init: the chunk ran the
   # thread's program (one trace, one executable) and compiled nothing itself.
   perf = trained["perf"]
