@@ -186,7 +186,7 @@ def test_parts_and_names():
   assert longer.discount == 0.999 and "num_obstacles" not in dict(longer.env_overrides)
 
 
-def test_parts_of_several_pixel_seeds_and_the_seeds_counted_once(tmp_path):
+def test_parts_of_several_pixel_seeds_and_the_seeds_counted_once(tmp_path, capsys):
   paper = protocol.PAPER_PROTOCOL
   single = protocol.with_seeds_per_part(paper, 1)
   names = {p.name for p in protocol.parts(single)}
@@ -210,6 +210,17 @@ def test_parts_of_several_pixel_seeds_and_the_seeds_counted_once(tmp_path):
   # A part of three seeds joins one-seed parts of other rows under the paper protocol...
   done = {n: payload(n) for n in ("sac-fusion.s0-2", "sac-image.s0", "sac-image.s1")}
   protocol.check_not_stale(paper, tmp_path, done)
+  # --list names the command for the seeds a row's done one-seed parts lack.
+  (tmp_path / "parts").mkdir()
+  for name, part in done.items():
+    row = {"row": protocol.part_named(paper, name).row.name, "complete": True}
+    (tmp_path / "parts" / f"{name}.json").write_text(json.dumps({**part, **row}))
+  assert table_main(["--list", "--no-extra", "--out", str(tmp_path)]) == 0
+  listed = {line.split()[0]: line for line in capsys.readouterr().out.splitlines()}
+  assert listed["sac-image.s0-2"].endswith(
+    "seeds done in sac-image.s0, sac-image.s1; left: --seeds-per-part 1 --part sac-image.s2"
+  )
+  assert listed["sac-fusion.s0-2"].split()[1:] == ["done"]
   # ...but never one of its own row that shares a seed.
   done["sac-fusion.s1"] = payload("sac-fusion.s1")
   with pytest.raises(ValueError, match=r"share seeds.*sac-fusion\.s0-2 and sac-fusion\.s1"):

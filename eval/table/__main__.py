@@ -31,6 +31,7 @@ from eval.table.protocol import (
   check_not_stale,
   load_parts,
   overlapping,
+  part_named,
   parts,
   stale_keys,
   with_seeds_per_part,
@@ -103,9 +104,19 @@ def _list(protocol: dict, out: Path, extra: bool) -> int:
       if stale_keys(protocol, done[p.name]):
         state += ", under other settings (stale)"
     elif others := overlapping(protocol, done, p):
-      state = f"seeds done in {', '.join(others)}"
+      state = f"seeds done in {', '.join(others)}" + _seeds_left(protocol, p, others)
     print(f"{p.name:<32} {state}")
   return 0
+
+
+def _seeds_left(protocol: dict, part, others: list[str]) -> str:
+  """The command for the seeds of ``part`` that its done parts ``others`` lack, if any."""
+  done = {s for name in others for s in part_named(protocol, name).seeds}
+  left = [s for s in part.seeds if s not in done]
+  if not left:
+    return ""
+  names = " ".join(f"--part {part.row.name}.s{s}" for s in left)
+  return f"; left: --seeds-per-part 1 {names}"
 
 
 def _compile_cache(args) -> None:
