@@ -59,28 +59,33 @@ def load_agent(
   readable checkpoint (``which="final"``) or its validation-best agents (``"val_best"``), or
   those of env step ``step``: the config and the agent come from that one step, read once.
   ``env``: an env with the run's observation (e.g. its held-out variant)."""
-  if which not in checkpoint.WHICH:
-    raise ValueError(f"which={which!r} is not valid; expected one of {checkpoint.WHICH}")
-  step = agent_step(run_dir, which) if step is None else step
-  config = checkpoint.read_config(run_dir, step)
+  step, config = _step_and_config(run_dir, which, step)
   if not 0 <= seed_index < config.num_seeds:
     raise ValueError(
       f"seed_index {seed_index} out of range: the run trained {config.num_seeds} seed(s)"
     )
-  agent, stacked, config = load_agents(run_dir, env, which, step)
+  agent, stacked = _restore(run_dir, env, which, step, config)
   return agent, jax.tree.map(lambda x: x[seed_index], stacked), config
 
 
 def load_agents(run_dir: Path, env, which: str = "final", step: int | None = None):
   """(agent module, every seed's agent state stacked on a leading seed axis, run config), as
   ``load_agent`` reads them, in one restore of the checkpoint."""
-  import orbax.checkpoint as ocp
+  step, config = _step_and_config(run_dir, which, step)
+  return (*_restore(run_dir, env, which, step, config), config)
 
+
+def _step_and_config(run_dir: Path, which: str, step: int | None):
   if which not in checkpoint.WHICH:
     raise ValueError(f"which={which!r} is not valid; expected one of {checkpoint.WHICH}")
-  if step is None:
-    step = agent_step(run_dir, which)
-  config = checkpoint.read_config(run_dir, step)
+  step = agent_step(run_dir, which) if step is None else step
+  return step, checkpoint.read_config(run_dir, step)
+
+
+def _restore(run_dir: Path, env, which: str, step: int, config: Config):
+  """(agent module, the seeds' agent states of ``step`` stacked), in one restore."""
+  import orbax.checkpoint as ocp
+
   # The state's structure and shapes only (its values come from the checkpoint): no init to run.
   agent, shapes = template(config, env)
   # Onto this process's first device, whatever mesh the run was saved from.
@@ -98,7 +103,7 @@ def load_agents(run_dir: Path, env, which: str = "final", step: int | None = Non
     mngr.close()
   if restored is None:  # raised outside the except: orbax's error is not kept alive
     raise checkpoint.CorruptCheckpoint(message)
-  return agent, serialization.from_state_dict(shapes, restored["agent"]), config
+  return agent, serialization.from_state_dict(shapes, restored["agent"])
 
 
 __all__ = ["agent_step", "load_agent", "load_agents", "template"]

@@ -332,6 +332,7 @@ def run_table(
   start = time.perf_counter()
   done = load_parts(out)
   check_not_stale(protocol, out, done)
+  compile_ahead = by_default() if compile_ahead is None else compile_ahead
   for part in _todo(protocol, only, extra):
     if part.name in done and (done[part.name]["complete"] or not redo_incomplete):
       if only:  # a part the user named: say why nothing ran
@@ -347,8 +348,7 @@ def run_table(
     if left is not None and left < protocol.get("min_part_s", 60):
       log(f"{left:.0f} s left: stopping before part {part.name}")
       break
-    ahead = by_default() if compile_ahead is None else compile_ahead
-    limit = None if left is None else training_limit(left, score_reserve, ahead)
+    limit = None if left is None else training_limit(left, score_reserve, compile_ahead)
     if limit is not None and limit <= 0:
       log(f"{left:.0f} s left, all of it the scoring's reserve: stopping before part {part.name}")
       break
