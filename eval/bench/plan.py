@@ -117,6 +117,15 @@ PARTS = {
     ["--algos", "sac", "--conv-impls", "patches", "rows", "--updates", "100", "--repeats", "3"],
     200,
   ),
+  # Where the 3-seed update's time goes under the rows convs (the image rows' setting): the
+  # four timings of seeds_profile, with a trace of 10 updates each.
+  "seeds_profile_rows": (
+    "bench_gpu_seeds_32px_rows_profile.json",
+    "eval.bench.seeds",
+    ["--algos", "sac", "--conv-impls", "rows", "--updates", "100", "--repeats", "3"]
+    + ["--profile", "10"],
+    150,
+  ),
   # A part's periodic evaluations, one seed and three: the held-out evaluation and the
   # validation as one rollout and as two, 50 env steps a call, timed and traced
   # (eval/bench/evaluations.py).
