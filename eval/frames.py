@@ -17,6 +17,7 @@ import numpy as np
 
 import envs
 from eval.curves import pyplot
+from eval.provenance import output_problem
 
 
 def upscale(image: np.ndarray, factor: int) -> np.ndarray:
@@ -35,16 +36,28 @@ def main(argv=None):
   parser.add_argument("--steps", type=int, nargs="+", default=[0, 150])
   parser.add_argument("--routes", type=int, default=3)
   args = parser.parse_args(argv)
+  if args.routes < 1:
+    parser.error(f"--routes must be a positive number of held-out routes, got {args.routes}")
+  if min(args.steps) < 0:
+    parser.error(f"--steps must be control steps >= 0, got {args.steps}")
+  path = os.path.join(args.out, f"camera_{args.size}px.png")
+  if problem := output_problem(path):
+    parser.error(f"--out {args.out}: {problem}")
+  try:
+    env = envs.load(
+      args.env,
+      config_overrides={
+        "obs": "fusion",
+        "image_height": args.size,
+        "image_width": args.size,
+        "layouts": "eval",
+      },
+    )
+  except ValueError as e:  # an unknown env or a bad image size, with the valid ones
+    parser.error(f"--env {args.env} --size {args.size}: {e}")
+  if args.routes > env.config.num_eval_layouts:
+    parser.error(f"--routes must be at most {env.config.num_eval_layouts} (the held-out layouts)")
   plt = pyplot()
-  env = envs.load(
-    args.env,
-    config_overrides={
-      "obs": "fusion",
-      "image_height": args.size,
-      "image_width": args.size,
-      "layouts": "eval",
-    },
-  )
   reset = jax.jit(env.reset_to)
   step = jax.jit(env.step)
   # the pure-pursuit reference driver (any sensor variant)
@@ -70,7 +83,6 @@ def main(argv=None):
     row += [np.zeros_like(row[0])] * (len(args.steps) + 1 - len(row))
     rows.append(np.concatenate(row, axis=1))
   sheet = upscale(np.concatenate(rows, axis=0), 4)
-  path = os.path.join(args.out, f"camera_{args.size}px.png")
   plt.imsave(path, sheet)
   print(
     f"wrote {path} ({sheet.shape[1]}x{sheet.shape[0]}): rows = routes, "

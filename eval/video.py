@@ -21,6 +21,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from eval.provenance import output_problem
+
 FPS = 12.5  # every 2nd control step of 0.04 s: real time
 SIZE = (640, 320)  # pixels, both divisible by 16 (the MP4 encoder's macro blocks)
 
@@ -160,6 +162,21 @@ def write(frames: list[np.ndarray], path: Path, fps: float = FPS) -> Path:
   return path
 
 
+def _check_args(parser, args) -> None:
+  """Refuses bad numbers before any checkpoint is read or anything compiled."""
+  from envs.driving_config import MAX_IMAGE_SIDE
+  from eval.evaluate import NUM_ROUTES
+
+  if not 0 <= args.route < NUM_ROUTES:
+    parser.error(f"--route must be a held-out route index in 0..{NUM_ROUTES - 1}, got {args.route}")
+  if args.every < 1:
+    parser.error(f"--every must be a positive number of control steps, got {args.every}")
+  if not 1 <= args.image_size <= MAX_IMAGE_SIDE:
+    parser.error(f"--image-size must be in 1..{MAX_IMAGE_SIDE} pixels, got {args.image_size}")
+  if args.seed_index < 0:
+    parser.error(f"--seed-index must be >= 0, got {args.seed_index}")
+
+
 def main(argv=None):
   parser = argparse.ArgumentParser(
     prog="python -m eval.video",
@@ -175,12 +192,19 @@ def main(argv=None):
   parser.add_argument("--out", help="the .gif (an .mp4 beside it); default docs/video/<name>.gif")
   parser.add_argument("--no-mp4", action="store_true", help="write the GIF only")
   args = parser.parse_args(argv)
+  _check_args(parser, args)
   import rsdrl
+  from rsdrl import checkpoint
 
-  make_policy, params = rsdrl.load_policy(args.run, args.agent, args.seed_index)
+  try:
+    make_policy, params = rsdrl.load_policy(args.run, args.agent, args.seed_index)
+  except (checkpoint.RunError, FileNotFoundError, ValueError) as e:
+    parser.error(f"--run {args.run}: {e}")
   config = make_policy.config
   name = f"{config.algo}_{config.obs}_route{args.route}"
   gif = Path(args.out or f"docs/video/{name}.gif").with_suffix(".gif")
+  if problem := output_problem(gif):
+    parser.error(f"--out {gif}: {problem}")
   trace = episode(make_policy, params, args.route, image_size=args.image_size)
   frames = render(trace, args.every, title=f"{config.algo.upper()} {config.obs}  ")
   outs = [write(frames, gif)] + ([] if args.no_mp4 else [write(frames, gif.with_suffix(".mp4"))])

@@ -62,3 +62,20 @@ def test_episode_of_a_policy_on_a_held_out_route(tmp_path):
   assert np.all(np.isfinite(trace["lateral"])) and trace["reward"][0] == 0.0
   path = video.write(video.render(trace, every=1), tmp_path / "route1.gif")
   assert path.stat().st_size > 0
+
+
+@pytest.mark.parametrize(
+  "argv, message",
+  [
+    (["--route", "25"], "--route must be a held-out route index in 0..24"),
+    (["--every", "0"], "--every must be a positive"),
+    (["--image-size", "0"], "--image-size must be in 1..256"),
+    (["--seed-index", "-1"], "--seed-index must be >= 0"),
+    ([], "no checkpoint under"),  # the run folder holds no checkpoint
+  ],
+)
+def test_cli_refuses_bad_arguments_before_reading_a_run(tmp_path, capsys, argv, message):
+  with pytest.raises(SystemExit) as exit_info:
+    video.main(["--run", str(tmp_path / "run"), "--out", str(tmp_path / "v.gif"), *argv])
+  assert exit_info.value.code == 2 and message in capsys.readouterr().err
+  assert not (tmp_path / "v.gif").exists()
