@@ -87,6 +87,15 @@ def _check_args(parser, args) -> None:
       parser.error(f"{flag} {path}: {problem}")
   if args.out and (problem := output_problem(Path(args.out) / "eval.json")):
     parser.error(f"--out {args.out}: {problem}")
+  if args.out:
+    named = {}
+    for run in args.run:  # each run's JSON goes to --out/<its folder name>/
+      if (other := named.setdefault(Path(run).resolve().name, run)) != run:
+        parser.error(
+          f"--run {other} and --run {run} share the folder name {Path(run).resolve().name!r}, "
+          f"so their results would overwrite each other under --out {args.out}; evaluate "
+          "them in separate commands or without --out"
+        )
   for run in args.run:
     if not checkpoint.steps(Path(run)):
       parser.error(

@@ -104,6 +104,17 @@ def test_a_full_disk_at_another_run_file_is_one_line(tmp_path, monkeypatch, caps
   assert err == f"error: {tmp_path / 'run' / 'perf.json'}: No space left on device\n"
 
 
+def test_eval_out_refuses_two_runs_of_one_folder_name(tmp_path, capsys, no_compile):
+  """Their eval JSONs would both be written to --out/<name>/eval.json, one over the other."""
+  from eval.__main__ import main as eval_main
+
+  runs = [str(tmp_path / side / "run") for side in ("a", "b")]
+  with pytest.raises(SystemExit) as exit_info:
+    eval_main(["--run", runs[0], "--run", runs[1], "--out", str(tmp_path / "scores")])
+  assert exit_info.value.code == 2 and "share the folder name 'run'" in capsys.readouterr().err
+  assert not (tmp_path / "scores").exists()
+
+
 def test_torn_last_metrics_line_is_dropped_and_a_bad_one_before_it_refused(tmp_path):
   path = tmp_path / "metrics.jsonl"
   whole = [json.dumps({"epoch": i, "env_steps": 160 * i}) for i in (1, 2, 3)]
