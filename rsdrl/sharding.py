@@ -68,7 +68,7 @@ def check_divisible(config: Config, num_devices: int, sample_shards: int) -> Non
       what = f"the {by} devices of the data mesh" if by == num_devices else split
       raise ValueError(
         f"{key}={value} must divide by {what} (each device holds {key} / devices): set "
-        f"--set {key}={by * max(1, round(value / by))}, or --devices to a divisor of {value}"
+        f"{key} to {by * max(1, round(value / by))}, or --devices to a divisor of {value}"
       )
 
 
