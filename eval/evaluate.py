@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 from collections.abc import Callable
 from pathlib import Path
+from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
@@ -92,17 +93,21 @@ def _accumulate(acc: dict, nxt, live, err) -> dict:
   }
 
 
+def _error_stats(acc: dict) -> dict:
+  """Each route's lateral RMSE and the accumulators of its absolute lateral error."""
+  return {
+    "rmse": jnp.sqrt(acc["abs_sq_sum"] / jnp.maximum(acc["steps"], 1)),
+    **{k: acc[k] for k in ("abs_sum", "abs_sq_sum", "abs_min", "abs_max")},
+    "max_offset": acc["abs_max"],
+    "steps": acc["steps"],
+  }
+
+
 def _route_stats(result: rollout_lib.Rollout, start) -> dict:
   """The per-route values of ``make_rollout`` from a rollout and the routes' start state."""
   acc, sums = result.acc, result.sums
   return {
-    "rmse": jnp.sqrt(acc["abs_sq_sum"] / jnp.maximum(acc["steps"], 1)),
-    "abs_sum": acc["abs_sum"],
-    "abs_sq_sum": acc["abs_sq_sum"],
-    "abs_min": acc["abs_min"],
-    "abs_max": acc["abs_max"],
-    "max_offset": acc["abs_max"],
-    "steps": acc["steps"],
+    **_error_stats(acc),
     "route_completion": jnp.clip(acc["progress"] / start.info["route_length"], 0.0, 1.0),
     "goal_reached": jnp.clip(sums["goal_reached"], 0.0, 1.0),
     "collision": jnp.clip(sums["collision"], 0.0, 1.0),
@@ -208,23 +213,21 @@ def route_data(env, num_routes: int = NUM_ROUTES):
 
 
 def lateral_statistics(lateral, alive) -> dict:
-  """Per-route accumulators of the absolute lateral error from a per-step trace.
+  """Per-route accumulators of the absolute lateral error from a per-step trace, by the same
+  per-step update as `make_rollout`'s (a route's error counts on its live steps).
 
   lateral: (R, T) signed offsets [m]; alive: (R, T), 1 on the steps that count (the route's
-  steps up to its end), 0 after. The same accumulators as `make_rollout` returns."""
-  lateral = np.asarray(lateral, np.float64)
-  mask = np.asarray(alive, np.float64) > 0
-  err = np.abs(lateral)
-  steps = mask.sum(1).astype(np.float64)
-  abs_sq_sum = np.where(mask, err**2, 0.0).sum(1)
-  return {
-    "steps": steps,
-    "abs_sum": np.where(mask, err, 0.0).sum(1),
-    "abs_sq_sum": abs_sq_sum,
-    "abs_min": np.where(mask, err, np.inf).min(1),
-    "abs_max": np.where(mask, err, 0.0).max(1),
-    "rmse": np.sqrt(abs_sq_sum / np.maximum(steps, 1)),
-  }
+  steps up to its end), 0 after."""
+  lateral, live = jnp.asarray(lateral, jnp.float32), jnp.asarray(alive, jnp.float32)
+  zeros = jnp.zeros(lateral.shape[0])
+  stand_in = SimpleNamespace(reward=zeros, info={"progress": zeros})  # the error's accumulators
+
+  def step(acc, step_values):
+    offset, step_live = step_values
+    return _accumulate(acc, stand_in, step_live, jnp.abs(offset)), None
+
+  acc, _ = jax.lax.scan(step, _zero_accumulators(lateral.shape[0]), (lateral.T, live.T))
+  return {k: np.asarray(v, np.float64) for k, v in _error_stats(acc).items()}
 
 
 def pool_statistics(per_route: dict) -> dict:
