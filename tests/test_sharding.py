@@ -79,7 +79,7 @@ def test_devices_option():
   assert cli.make_config(args, parser)[0].devices == 2
   args = parser.parse_args(["--env", "tests.probe_env:Probe", "--devices", "all"])
   assert cli.make_config(args, parser)[0].devices is None
-  assert isinstance(cli._devices("ALL"), str)
+  assert cli._devices("ALL") == "all"  # any case
   with pytest.raises(argparse.ArgumentTypeError):
     cli._devices("two")
 
