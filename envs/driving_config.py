@@ -14,6 +14,7 @@ OBS_MODES = ("fusion", "image", "sensor")
 SENSOR_VARIANTS = ("lookahead", "route", "world")
 LAYOUT_MODES = ("train", "eval", "val", "random")
 MAX_IMAGE_SIDE = 256
+MAX_TIMESTEP = 0.05  # [s] the largest physics step accepted: the car's contacts need small steps
 _LOOKAHEAD = (5.0, 10.0, 15.0, 20.0)
 # Seeds of "random" layouts start past the named sets.
 _RANDOM_SEED_OFFSET = 2 * track_lib.EVAL_SEED_OFFSET
@@ -113,6 +114,12 @@ class Config:
       raise ValueError(f"num_obstacles must be an integer >= 0, got {self.num_obstacles!r}")
     if self.aero_drag < 0 or self.start_speed < 0:
       raise ValueError("aero_drag and start_speed must be >= 0")
+    if self.timestep > MAX_TIMESTEP:
+      raise ValueError(
+        f"timestep={self.timestep} is too large: the physics step must be <= {MAX_TIMESTEP} s "
+        "(larger steps make the car's contact dynamics unstable; the default is 0.01 s, and "
+        "substeps sets the control period)"
+      )
     if max(self.image_height, self.image_width) > MAX_IMAGE_SIDE:
       raise ValueError(
         f"image {self.image_height}x{self.image_width} is too large: each side must be "

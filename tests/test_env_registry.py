@@ -28,6 +28,7 @@ def test_registry_and_default_configs():
     ("CarTrack", {"image_height": 4096}, "too large"),
     ("CarTrack", {"layouts": "test"}, "expected one of \\('train', 'eval', 'val', 'random'\\)"),
     ("CarTrack", {"lane_width": 0.0}, "lane_width must be a positive number"),
+    ("CarTrack", {"timestep": 0.5}, "timestep=0.5 is too large"),
     ("CarTrack", {"episode_length": "ten"}, "episode_length must be a int, got the string 'ten'"),
     ("CarTrack", {"lane_width": float("nan")}, "lane_width must be a finite number"),
   ],
